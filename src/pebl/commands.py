@@ -133,7 +133,16 @@ def train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="cpu")
     p.add_argument("--set", action="append", metavar="NAME=VALUE",
                    help="override an algorithm setting, e.g. --set heads=15 (repeatable)")
+    speed_arguments(p)
     p.add_argument("--no-progress", action="store_true")
+
+
+def speed_arguments(p: argparse.ArgumentParser) -> None:
+    """The speed options of ``pebl.speed`` (off by default: the exact float32 update)."""
+    p.add_argument("--compile", action="store_true",
+                   help="torch.compile the update's forward maths (first update compiles)")
+    p.add_argument("--precision", choices=["float32", "bf16"], default="float32",
+                   help="bf16: bfloat16 autocast for networks; targets/losses stay float32")
 
 
 def dataset_info(path: str | Path, data) -> dict:
@@ -179,7 +188,8 @@ def train_main(args: argparse.Namespace) -> int:
     cfg = TrainConfig(steps=args.steps, seed=args.seed, eval_episodes=args.eval_episodes,
                       eval_every=args.eval_every, checkpoint_every=args.checkpoint_every,
                       log_every=args.log_every, device=args.device,
-                      progress=not args.no_progress)
+                      progress=not args.no_progress, compile=args.compile,
+                      precision=args.precision)
     result = run_training(args.algo, args.dataset, args.run_dir, cfg,
                           parse_assignments(args.set), args.env)
     print_result(result)

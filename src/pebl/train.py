@@ -32,6 +32,7 @@ from pebl.errors import PeblError
 from pebl.evaluate import evaluate
 from pebl.io import atomic_path, load_torch, save_torch, write_json
 from pebl.provenance import command_line, machine_info, package_versions
+from pebl.speed import SpeedOptions
 
 CHECKPOINT_FORMAT = "pebl-checkpoint-v1"
 
@@ -50,6 +51,23 @@ class TrainConfig:
     device: str = "cpu"
     tensorboard: bool = True
     progress: bool = True
+    # Speed options (pebl.speed; they change rounding, so they are off by default):
+    compile: bool = False  # torch.compile the update's forward maths
+    precision: str = "float32"  # "bf16": bfloat16 autocast, targets and losses in float32
+
+
+# Settings that do not change the numbers, or (speed options) that are named in a run's
+# identity only when set, so runs made before the options existed still resume and match.
+_NOT_IN_IDENTITY = ("progress",)
+_IN_IDENTITY_WHEN_SET = {"compile": False, "precision": "float32"}
+
+
+def run_identity_config(cfg: TrainConfig) -> dict[str, Any]:
+    return {
+        k: v for k, v in to_dict(cfg).items()
+        if k not in _NOT_IN_IDENTITY
+        and not (k in _IN_IDENTITY_WHEN_SET and v == _IN_IDENTITY_WHEN_SET[k])
+    }
 
 
 def fingerprint(data: Transitions) -> str:
@@ -152,7 +170,7 @@ def train(
     identity = {
         "algo": algo_name,
         "config": to_dict(algo_config),
-        "train_config": {k: v for k, v in to_dict(cfg).items() if k not in ("progress",)},
+        "train_config": run_identity_config(cfg),
         "dataset_fingerprint": fingerprint(data),
         "env": env_id,
     }
@@ -167,8 +185,10 @@ def train(
     device = cfg.device
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise PeblError("device cuda requested but CUDA is not available")
+    speed = SpeedOptions(cfg.compile, cfg.precision)
     torch.manual_seed(cfg.seed)
     algo = algos.build(algo_name, obs_shape, n_actions, algo_config, device=device)
+    algo.set_speed(speed)
     data = data.to(device)
     masks = None
     if algo.mask_heads:

@@ -17,6 +17,7 @@ from torch import Tensor, nn
 
 from pebl.data import Batch
 from pebl.nets.ensemble import masked_ensemble_loss  # noqa: F401  (re-exported)
+from pebl.speed import SpeedOptions, accelerate
 
 
 @dataclass
@@ -40,6 +41,19 @@ class Algorithm:
     def __init__(self) -> None:
         self.checkpointed: dict[str, Any] = {}
         self.device = torch.device("cpu")
+        self.speed = SpeedOptions()
+        self._fast: dict[str, Any] = {}
+
+    def set_speed(self, options: SpeedOptions) -> None:
+        """Run the heavy maths of :meth:`update` compiled and/or in bf16 (``pebl.speed``)."""
+        self.speed, self._fast = options, {}
+
+    def fast(self, fn: Any) -> Any:
+        """``fn`` (a method holding an update's forward maths) under the speed options."""
+        key = fn.__name__
+        if key not in self._fast:
+            self._fast[key] = accelerate(fn, self.speed, self.device)
+        return self._fast[key]
 
     def update(self, batch: Batch) -> dict[str, Tensor]:
         raise NotImplementedError

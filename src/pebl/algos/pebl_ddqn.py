@@ -94,20 +94,33 @@ class PeblDDQN(Algorithm):
         mean, std = ensemble_mean_std(q_heads)
         return mean - c * std
 
+    @torch.no_grad()
+    def next_state_values(self, next_obs: Tensor, c_pi: Tensor) -> Tensor:
+        """Target heads' values ``[H, B]`` at ``a* = argmax_a [mu - C_pi sigma]`` (online net)."""
+        next_action = self.pessimistic(self.q(next_obs), c_pi).argmax(-1)
+        next_q = self.q_target(next_obs)  # [H, B, A]
+        idx = next_action.view(1, -1, 1).expand(next_q.shape[0], -1, 1)
+        return next_q.gather(2, idx).squeeze(2)
+
+    @torch.no_grad()
+    def target_from(self, reward: Tensor, terminal: Tensor, next_q: Tensor) -> Tensor:
+        next_mean, next_std = ensemble_mean_std(next_q)
+        bound = next_mean - self.config.c_y * next_std
+        return reward + self.config.gamma * (1.0 - terminal) * bound
+
     def td_target(self, batch: Batch) -> Tensor:
-        cfg = self.config
-        with torch.no_grad():
-            next_action = self.pessimistic(self.q(batch.next_obs), self.c_pi).argmax(-1)
-            next_q = self.q_target(batch.next_obs)  # [H, B, A]
-            idx = next_action.view(1, -1, 1).expand(next_q.shape[0], -1, 1)
-            next_mean, next_std = ensemble_mean_std(next_q.gather(2, idx).squeeze(2))
-            bound = next_mean - cfg.c_y * next_std
-            return batch.reward + cfg.gamma * (1.0 - batch.terminal) * bound
+        next_q = self.next_state_values(batch.next_obs, self.c_pi)
+        return self.target_from(batch.reward, batch.terminal, next_q)
+
+    def forward_terms(self, obs: Tensor, next_obs: Tensor, c_pi: Tensor) -> tuple[Tensor, Tensor]:
+        """Every network evaluation of one step (compilable): Q(s, .) ``[H, B, A]`` with its
+        graph, and the target heads' values at s' ``[H, B]`` without."""
+        return self.q(obs), self.next_state_values(next_obs, c_pi)
 
     def update(self, batch: Batch) -> dict[str, Tensor]:
         cfg = self.config
-        y = self.td_target(batch)
-        q_all = self.q(batch.obs)  # [H, B, A]
+        q_all, next_q = self.fast(self.forward_terms)(batch.obs, batch.next_obs, self.c_pi)
+        y = self.target_from(batch.reward, batch.terminal, next_q)
         idx = batch.action.view(1, -1, 1).expand(q_all.shape[0], -1, 1)
         q_data = q_all.gather(2, idx).squeeze(2)  # [H, B]
         loss = masked_ensemble_loss(huber(q_data, y.expand_as(q_data)), batch.mask)

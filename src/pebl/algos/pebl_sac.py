@@ -49,7 +49,7 @@ from pebl.nets.policies import (
     LogScalar,
     flat_obs,
     optimize,
-    policy_samples,
+    policy_samples_from_noise,
     polyak_update,
 )
 
@@ -103,22 +103,47 @@ class PeblSAC(SAC):
         self, reward: Tensor, terminal: Tensor, next_obs: Tensor, next_action: Tensor,
         next_log_pi: Tensor,
     ) -> Tensor:
+        m_next = per_head_min(self.critic_target(next_obs, next_action))
+        return self.target_from(reward, terminal, m_next, next_log_pi)
+
+    @torch.no_grad()
+    def target_from(
+        self, reward: Tensor, terminal: Tensor, m_next: Tensor, next_log_pi: Tensor
+    ) -> Tensor:
+        """Step 4's target from the target critics' per-head minima ``m_next [H, B]``."""
         cfg = self.config
-        mu, sigma = ensemble_mean_std(per_head_min(self.critic_target(next_obs, next_action)))
+        mu, sigma = ensemble_mean_std(m_next)
         bound = mu - cfg.c_y * sigma
         if cfg.backup_entropy:
             bound = bound - self.alpha.value * next_log_pi
         return reward + cfg.gamma * (1.0 - terminal) * bound
 
+    def forward_terms(
+        self, obs: Tensor, action: Tensor, next_obs: Tensor, noise: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        """Every network evaluation of one step (no random draws, no optimizer: compilable).
+
+        Returns log pi(a~|s), log pi(a'|s'), Q(s, a) ``[2, H, B]`` with its graph to the critics'
+        weights, m(s, a~) ``[H, B]`` with its graph to the actor only (critic weights detached),
+        and the target critics' m'(s', a') ``[H, B]`` without graph.
+        """
+        pi, log_pi, next_pi, next_log_pi = (
+            t[:, 0] for t in policy_samples_from_noise(self.actor, noise, obs, next_obs)
+        )
+        q_data = self.critic(obs, action)
+        m_pi = per_head_min(self.critic(obs, pi, detach_weights=True))
+        with torch.no_grad():
+            m_next = per_head_min(self.critic_target(next_obs, next_pi))
+        return log_pi, next_log_pi, q_data, m_pi, m_next
+
     def update(self, batch: Batch) -> dict[str, Tensor]:
         cfg = self.config
         obs, next_obs = flat_obs(batch.obs), flat_obs(batch.next_obs)
-        pi, log_pi, next_pi, next_log_pi = (
-            t[:, 0] for t in policy_samples(self.actor, self.rng, obs, next_obs)
+        noise = self.rng.normal(2 * obs.shape[0], 1, self.act_dim)
+        log_pi, next_log_pi, q_data, m_pi, m_next = self.fast(self.forward_terms)(
+            obs, batch.action, next_obs, noise
         )
-        q_data = self.critic(obs, batch.action)  # [2, H, B], graph for step 4
-        q_pi = self.critic(obs, pi)  # [2, H, B], graph to the actor for step 3
-        mu_pi, sigma_pi = ensemble_mean_std(per_head_min(q_pi))
+        mu_pi, sigma_pi = ensemble_mean_std(m_pi)
         with torch.no_grad():
             mu_data, sigma_data = ensemble_mean_std(per_head_min(q_data))
         metrics: dict[str, Tensor] = {}
@@ -134,13 +159,14 @@ class PeblSAC(SAC):
         # 3. actor on the pessimistic value.
         lower_pi = mu_pi - c_pi * sigma_pi
         actor_loss = (alpha * log_pi - lower_pi).mean()
-        actor_norm = optimize(self.actor_opt, actor_loss, self.actor_params, cfg.grad_clip)
         # 4. critics: masked Huber of every head against the one shared pessimistic target.
-        y = self.td_target(batch.reward, batch.terminal, next_obs, next_pi, next_log_pi)
+        y = self.target_from(batch.reward, batch.terminal, m_next, next_log_pi)
         td = TD_LOSSES[cfg.td_loss]  # Huber (delta 1) by default
         per_head = td(q_data, y.expand_as(q_data)).mean(0)  # 0.5 / 0.5 over critics: [H, B]
         critic_loss = masked_ensemble_loss(per_head, batch.mask)
-        critic_norm = optimize(self.critic_opt, critic_loss, self.critic_params, cfg.grad_clip)
+        # One backward serves both steps: the actor's loss reaches only the actor (critic
+        # weights detached in m_pi) and the critics' loss only the critics.
+        actor_norm, critic_norm = self.step_actor_and_critic(actor_loss, critic_loss)
         # 5. Polyak (trainable parts only: a prior averaged with its own copy stays the same).
         polyak_update(self.critic_target.trainable_parameters(), self.critic_params, cfg.tau)
 

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from pebl.algos.base import Algorithm, ValueEstimate, huber
+from pebl.algos.base import Algorithm, ValueEstimate, clip_and_step, huber
 from pebl.data import Batch
 from pebl.errors import PeblError
 from pebl.nets.policies import (
@@ -42,7 +42,7 @@ from pebl.nets.policies import (
     SquashedGaussianActor,
     flat_obs,
     optimize,
-    policy_samples,
+    policy_samples_from_noise,
     polyak_update,
     temperature_loss,
 )
@@ -134,6 +134,18 @@ class SAC(Algorithm):
         metrics["entropy"] = -log_pi.detach().mean()
         return alpha
 
+    def step_actor_and_critic(
+        self, actor_loss: Tensor, critic_loss: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """One backward of both losses, then each optimizer's clipped step; returns the two
+        gradient norms. The caller guarantees each loss reaches only its own parameters."""
+        clip = math.inf if self.config.grad_clip is None else self.config.grad_clip
+        self.actor_opt.zero_grad(set_to_none=True)
+        self.critic_opt.zero_grad(set_to_none=True)
+        (actor_loss + critic_loss).backward(inputs=self.actor_params + self.critic_params)
+        return (clip_and_step(self.actor_opt, self.actor_params, clip),
+                clip_and_step(self.critic_opt, self.critic_params, clip))
+
     def td_losses(self, q_data: Tensor, y: Tensor) -> Tensor:
         """Per-critic TD losses ``[2]`` of ``q_data [2, B]`` against the shared target ``y [B]``."""
         return TD_LOSSES[self.config.td_loss](q_data, y.expand_as(q_data)).mean(-1)
@@ -150,23 +162,37 @@ class SAC(Algorithm):
 
     # --- the step --------------------------------------------------------------------------
 
+    def forward_terms(
+        self, obs: Tensor, action: Tensor, next_obs: Tensor, noise: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        """Every network evaluation of one step (compilable). Returns log pi(a~|s),
+        log pi(a'|s'), Q(s, a) ``[2, B]`` (graph to the critics), min_j Q^j(s, a~) ``[B]``
+        (graph to the actor only) and min_j Q'^j(s', a') ``[B]`` (no graph)."""
+        pi, log_pi, next_pi, next_log_pi = (
+            t[:, 0] for t in policy_samples_from_noise(self.actor, noise, obs, next_obs)
+        )
+        q_data = self.critic(obs, action)[:, 0]
+        q_pi = self.critic(obs, pi, detach_weights=True).min(0).values[0]
+        with torch.no_grad():
+            q_next = self.critic_target(next_obs, next_pi).min(0).values[0]
+        return log_pi, next_log_pi, q_data, q_pi, q_next
+
     def update(self, batch: Batch) -> dict[str, Tensor]:
         cfg = self.config
         obs, next_obs = flat_obs(batch.obs), flat_obs(batch.next_obs)
-        pi, log_pi, next_pi, next_log_pi = (
-            t[:, 0] for t in policy_samples(self.actor, self.rng, obs, next_obs)
+        noise = self.rng.normal(2 * obs.shape[0], 1, self.act_dim)
+        log_pi, next_log_pi, q_data, q_pi, q_next = self.fast(self.forward_terms)(
+            obs, batch.action, next_obs, noise
         )
         metrics: dict[str, Tensor] = {}
         alpha = self.temperature_step(log_pi, metrics)
-
-        q_pi = self.critic(obs, pi).min(0).values[0]
         actor_loss = (alpha * log_pi - q_pi).mean()
-        actor_norm = optimize(self.actor_opt, actor_loss, self.actor_params, cfg.grad_clip)
-
-        y = self.td_target(batch.reward, batch.terminal, next_obs, next_pi, next_log_pi)
-        q_data = self.critic(obs, batch.action)[:, 0]  # [2, B]
+        with torch.no_grad():
+            if cfg.backup_entropy:
+                q_next = q_next - alpha * next_log_pi
+            y = batch.reward + cfg.gamma * (1.0 - batch.terminal) * q_next
         critic_loss = self.td_losses(q_data, y).mean()  # 0.5 / 0.5 over the two critics
-        critic_norm = optimize(self.critic_opt, critic_loss, self.critic_params, cfg.grad_clip)
+        actor_norm, critic_norm = self.step_actor_and_critic(actor_loss, critic_loss)
         polyak_update(self.critic_target.trainable_parameters(), self.critic_params, cfg.tau)
 
         return {

@@ -109,7 +109,8 @@ def run_grid(args: argparse.Namespace, profile: Profile) -> None:
                                   checkpoint_every=schedule(profile.checkpoint_every, log_every,
                                                             steps),
                                   log_every=log_every, device=args.device,
-                                  progress=not args.no_progress)
+                                  progress=not args.no_progress,
+                                  compile=args.compile, precision=args.precision)
                 run_dir = Path(args.runs_dir) / args.profile / maze / f"seed{seed}" / algo
                 result = run_training(algo, dataset, run_dir, cfg, overrides,
                                       env=f"maze2d:{maze}")

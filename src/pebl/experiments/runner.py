@@ -12,6 +12,8 @@ import importlib
 import json
 from pathlib import Path
 
+from pebl.commands import speed_arguments
+
 EXPERIMENTS = {"minatar": "pebl.experiments.minatar", "maze2d": "pebl.experiments.maze2d"}
 DEFAULT_RESULTS = {"minatar": "results/minatar", "maze2d": "results/maze2d"}
 
@@ -28,6 +30,7 @@ def experiment_arguments(p: argparse.ArgumentParser) -> None:
                             "tiny = smoke test")
         module.add_grid_arguments(q)
         q.add_argument("--device", default="cpu")
+        speed_arguments(q)
         q.add_argument("--no-progress", action="store_true")
 
 

@@ -37,13 +37,24 @@ class EnsembleLinear(nn.Module):
         nn.init.uniform_(self.weight, -bound, bound)
         nn.init.uniform_(self.bias, -bound, bound)
 
-    def forward(self, x: Tensor) -> Tensor:
+    def forward(self, x: Tensor, detach_weights: bool = False) -> Tensor:
+        """``detach_weights``: no gradient to this layer's weights (it still flows to ``x``)."""
+        weight, bias = self.weight, self.bias
+        if detach_weights:
+            weight, bias = weight.detach(), bias.detach()
         if x.dim() == 2:
-            # Shared input: one (B, in) x (in, H*out) matmul instead of H copies of the input.
-            out = x @ self.weight.permute(1, 0, 2).reshape(self.in_features, -1)
-            out = out.view(x.shape[0], self.heads, self.out_features).transpose(0, 1)
-            return out + self.bias
-        return torch.baddbmm(self.bias, x, self.weight)
+            if self.in_features < self.out_features:
+                # Narrow shared input (e.g. SAC's (s, a)): one batched matmul on the input
+                # broadcast to every head gives the [H, B, out] layout directly.
+                x = x.unsqueeze(0).expand(self.heads, -1, -1)
+            else:
+                # Wide shared input (e.g. conv features): one (B, in) x (in, H*out) matmul.
+                out = x @ weight.permute(1, 0, 2).reshape(self.in_features, -1)
+                out = out.view(x.shape[0], self.heads, self.out_features).transpose(0, 1)
+                return out + bias
+        # bmm then add (not baddbmm): baddbmm first copies the broadcast bias into its output,
+        # an extra pass over [H, B, out]; a separate add fuses with the activation when compiled.
+        return torch.bmm(x, weight) + bias
 
     def extra_repr(self) -> str:
         return f"heads={self.heads}, in={self.in_features}, out={self.out_features}"
@@ -70,8 +81,12 @@ class EnsembleMLP(nn.Module):
         self.net = nn.Sequential(*layers)
         self.heads = heads
 
-    def forward(self, x: Tensor) -> Tensor:
-        return self.net(x)
+    def forward(self, x: Tensor, detach_weights: bool = False) -> Tensor:
+        if not detach_weights:
+            return self.net(x)
+        for layer in self.net:
+            x = layer(x, detach_weights=True) if isinstance(layer, EnsembleLinear) else layer(x)
+        return x
 
 
 class RandomizedPriorEnsemble(nn.Module):
@@ -101,8 +116,9 @@ class RandomizedPriorEnsemble(nn.Module):
     def trainable_parameters(self) -> list[nn.Parameter]:
         return list(self.trainable.parameters())
 
-    def forward(self, x: Tensor) -> Tensor:
-        out = self.trainable(x)
+    def forward(self, x: Tensor, detach_weights: bool = False) -> Tensor:
+        """``detach_weights``: gradients reach ``x`` only, not the trainable heads' weights."""
+        out = self.trainable(x, detach_weights)
         if self.beta != 0.0:
             out = out + self.beta * self.prior(x)
         return out

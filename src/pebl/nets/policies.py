@@ -167,10 +167,11 @@ class CriticEnsemble(nn.Module):
             return self.net.trainable_parameters()
         return list(self.net.parameters())
 
-    def forward(self, obs: Tensor, action: Tensor) -> Tensor:
+    def forward(self, obs: Tensor, action: Tensor, detach_weights: bool = False) -> Tensor:
+        """``detach_weights``: gradients flow to the inputs (the actor's actions) only."""
         lead = action.shape[:-1]
         x = torch.cat([obs, action], dim=-1).reshape(-1, obs.shape[-1] + action.shape[-1])
-        return self.net(x).view(self.critics, self.heads, *lead)
+        return self.net(x, detach_weights).view(self.critics, self.heads, *lead)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -339,8 +340,16 @@ def policy_samples(
     Returns ``(a [B, 1+extra, A], log_pi [B, 1+extra], a' [B, 1+extra, A], log_pi' ...)``; the
     samples at ``s`` keep their graph (for the actor's loss), those at ``s'`` are detached.
     """
+    noise = rng.normal(2 * obs.shape[0], 1 + extra, actor.act_dim)
+    return policy_samples_from_noise(actor, noise, obs, next_obs)
+
+
+def policy_samples_from_noise(
+    actor: SquashedGaussianActor, noise: Tensor, obs: Tensor, next_obs: Tensor
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """:func:`policy_samples` with the standard-normal ``noise [2B, n, A]`` given (rows ``:B``
+    for ``s``, ``B:`` for ``s'``): no random draws inside, so it can be compiled."""
     b = obs.shape[0]
     mean, log_std = actor(torch.cat([obs, next_obs]))
-    noise = rng.normal(2 * b, 1 + extra, mean.shape[-1])
     action, log_pi = squashed_gaussian_sample(mean.unsqueeze(1), log_std.unsqueeze(1), noise)
     return action[:b], log_pi[:b], action[b:].detach(), log_pi[b:].detach()

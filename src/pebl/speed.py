@@ -1,0 +1,63 @@
+"""Execution options for the heavy part of an update: ``torch.compile`` and bfloat16 autocast.
+
+Both change floating-point rounding, so both are options (off by default: the default update is
+the exact float32 algorithm of SPEC §3-4). ``benchmarks/validate_speed.py`` measures how far
+each option moves one update's numbers from the float32 eager reference, and
+``results/speed`` records short training runs with each option.
+
+* ``compile``: the algorithm's forward maths (networks, prior additions, activations, the
+  ensemble statistics) goes through ``torch.compile``; autograd builds the backward from it,
+  so it is compiled too. The optimizer steps stay eager. The first update pays the compilation
+  (tens of seconds on CPU); later updates reuse it.
+* ``precision="bf16"``: matmuls and activations run under ``torch.autocast`` in bfloat16 (fast
+  on CPUs with AMX and on GPUs); the returned values are cast back to float32 before any
+  target, loss or statistic that the optimizer sees, and the weights, gradients and optimizer
+  state stay float32.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from pebl.errors import PeblError
+
+PRECISIONS = ("float32", "bf16")
+
+
+@dataclass(frozen=True)
+class SpeedOptions:
+    compile: bool = False
+    precision: str = "float32"
+
+    def __post_init__(self) -> None:
+        if self.precision not in PRECISIONS:
+            raise PeblError(f"unknown precision {self.precision!r}; valid: {', '.join(PRECISIONS)}")
+
+
+def _to_float32(out: Any) -> Any:
+    if isinstance(out, Tensor):
+        return out.float() if out.is_floating_point() else out
+    if isinstance(out, tuple):
+        return tuple(_to_float32(o) for o in out)
+    if isinstance(out, dict):
+        return {k: _to_float32(v) for k, v in out.items()}
+    return out
+
+
+def accelerate(fn: Callable[..., Any], options: SpeedOptions, device: torch.device) -> Callable:
+    """``fn`` under ``options``: autocast inside (outputs back in float32), then compiled."""
+    if options.precision == "float32" and not options.compile:
+        return fn
+    bf16 = options.precision == "bf16"
+
+    def run(*args: Any) -> Any:
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
+            out = fn(*args)
+        return _to_float32(out)
+
+    return torch.compile(run, dynamic=False) if options.compile else run
