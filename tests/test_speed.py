@@ -1,0 +1,73 @@
+"""Speed options (pebl.speed): they stay close to the float32 reference, and are named in a
+run's identity only when set."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+
+from pebl import algos
+from pebl.data import Batch
+from pebl.errors import PeblError
+from pebl.speed import SpeedOptions
+from pebl.train import TrainConfig, run_identity_config
+
+
+def _sac_batch(n: int = 64, heads: int = 4) -> Batch:
+    g = torch.Generator().manual_seed(1)
+    return Batch(obs=torch.randn(n, 4, generator=g), action=torch.rand(n, 2, generator=g) * 2 - 1,
+                 next_obs=torch.randn(n, 4, generator=g), reward=torch.rand(n, generator=g),
+                 terminal=(torch.rand(n, generator=g) > 0.9).float(),
+                 mask=torch.rand(n, heads, generator=g) < 0.8)
+
+
+def _grads(algo) -> list[torch.Tensor]:
+    return [p.grad.clone() for m in algo.modules() for p in m.parameters() if p.grad is not None]
+
+
+def _rel(a, b) -> float:
+    num = sum(float((x - y).pow(2).sum()) for x, y in zip(a, b, strict=True))
+    return (num / sum(float(y.pow(2).sum()) for y in b)) ** 0.5
+
+
+def _pair(option: SpeedOptions):
+    _, cfg_cls, _ = algos.lookup("pebl_sac")
+    torch.manual_seed(0)
+    ref = algos.build("pebl_sac", (4,), 2, cfg_cls(heads=4, hidden=(32, 32), actor_hidden=(32,)))
+    fast = copy.deepcopy(ref)
+    fast.set_speed(option)
+    return ref, fast
+
+
+def test_bf16_update_close_to_float32_and_weights_stay_float32():
+    ref, fast = _pair(SpeedOptions(precision="bf16"))
+    batch = _sac_batch()
+    m_ref, m_fast = ref.update(batch), fast.update(batch)
+    rel = _rel(_grads(fast), _grads(ref))
+    assert 0 < rel < 0.05  # differs (bf16 is really used) but stays close
+    assert abs(float(m_fast["critic_loss"]) / float(m_ref["critic_loss"]) - 1) < 0.05
+    assert all(p.dtype == torch.float32 for m in fast.modules() for p in m.parameters())
+    assert all(v.dtype == torch.float32 for v in m_fast.values() if v.is_floating_point())
+
+
+def test_compiled_update_matches_eager():
+    ref, fast = _pair(SpeedOptions(compile=True))
+    batch = _sac_batch()
+    for _ in range(2):
+        m_ref, m_fast = ref.update(batch), fast.update(batch)
+    assert _rel(_grads(fast), _grads(ref)) < 1e-4
+    assert abs(float(m_fast["critic_loss"]) - float(m_ref["critic_loss"])) < 1e-4
+
+
+def test_unknown_precision_is_a_clear_error():
+    with pytest.raises(PeblError, match="unknown precision 'fp8'"):
+        SpeedOptions(precision="fp8")
+
+
+def test_speed_options_enter_a_run_identity_only_when_set():
+    default = run_identity_config(TrainConfig())
+    assert "compile" not in default and "precision" not in default and "progress" not in default
+    fast = run_identity_config(TrainConfig(compile=True, precision="bf16"))
+    assert fast["compile"] is True and fast["precision"] == "bf16"
