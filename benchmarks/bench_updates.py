@@ -1,10 +1,14 @@
 """Gradient updates per second of pebl's algorithms, beside the machine's matmul rate.
 
     python benchmarks/bench_updates.py [--seconds 5] [--threads N] [--device cpu]
+                                       [--only pebl_sac,...] [--options float32,compile,...]
 
-Prints, for each algorithm, updates/s, GFLOP per update (matmuls and convolutions, counted by
-torch's FlopCounterMode, forward + backward), the achieved GFLOP/s, and its ratio to the
-float32 matmul rate measured in the same run (so numbers compare across noisy machines).
+Prints the float32 and bfloat16 matmul rates measured in the same run, then, for each algorithm
+and speed option (``pebl.speed``: float32 eager = the reference; ``compile``; ``bf16``;
+``compile+bf16``), updates/s, GFLOP per update (matmuls and convolutions, counted by torch's
+FlopCounterMode on the eager float32 update, forward + backward), the achieved GFLOP/s and its
+ratio to the float32 rate (and, for bf16 rows, to the bf16 rate). Compiled rows pay their
+compilation before the timing starts.
 """
 
 from __future__ import annotations
@@ -22,6 +26,14 @@ from common import count_flops, matmul_rate, time_per_call  # noqa: E402
 from pebl import algos  # noqa: E402
 from pebl.data import Batch  # noqa: E402
 from pebl.provenance import machine_info  # noqa: E402
+from pebl.speed import SpeedOptions  # noqa: E402
+
+OPTIONS = {
+    "float32": SpeedOptions(),
+    "compile": SpeedOptions(compile=True),
+    "bf16": SpeedOptions(precision="bf16"),
+    "compile+bf16": SpeedOptions(compile=True, precision="bf16"),
+}
 
 BATCH = 256
 # (label, observation shape, action size): Breakout has 4 channels and the full action set of 6;
@@ -48,18 +60,20 @@ def make_batch(shape: str, heads: int, device: str) -> Batch:
     )
 
 
-def bench(name: str, shape: str, overrides: dict, seconds: float, device: str) -> dict:
+def bench(name: str, shape: str, overrides: dict, option: str, seconds: float,
+          device: str) -> dict:
     _, config_cls, _ = algos.lookup(name)
     config = config_cls(**overrides)
     torch.manual_seed(0)
     obs_shape, actions = SHAPES[shape]
     algo = algos.build(name, obs_shape, actions, config, device=device)
     batch = make_batch(shape, getattr(config, "heads", 0), device)
-    flops = count_flops(lambda: algo.update(batch))
+    flops = count_flops(lambda: algo.update(batch))  # eager float32: the algorithm's FLOPs
+    algo.set_speed(OPTIONS[option])
     sec = time_per_call(lambda: algo.update(batch), seconds=seconds, device=device)
-    return {"algo": name, "shape": shape, **overrides, "batch": BATCH, "updates_per_s": 1 / sec,
-            "ms_per_update": 1e3 * sec, "gflop_per_update": flops / 1e9,
-            "achieved_gflops": flops / sec / 1e9}
+    return {"algo": name, "shape": shape, "option": option, **overrides, "batch": BATCH,
+            "updates_per_s": 1 / sec, "ms_per_update": 1e3 * sec,
+            "gflop_per_update": flops / 1e9, "achieved_gflops": flops / sec / 1e9}
 
 
 def main() -> None:
@@ -69,29 +83,42 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--json", default=None, help="also write the rows to this file")
     parser.add_argument("--only", default=None, help="comma-separated algorithm names")
+    parser.add_argument("--options", default=",".join(OPTIONS),
+                        help="speed options for the ensembles (baselines: float32, compile)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    rate32 = matmul_rate(torch.float32, device=args.device)
-    cases = [("pebl_ddqn", "breakout", {"heads": 10}), ("ddqn", "breakout", {}),
-             ("bcq", "breakout", {}), ("bc", "breakout", {}),
-             ("pebl_sac", "maze2d", {"heads": 15}), ("pebl_sac", "halfcheetah", {"heads": 15}),
-             ("sac", "maze2d", {})]
+    options = args.options.split(",")
+    cases = []
+    for name, shape, o in [("pebl_ddqn", "breakout", {"heads": 10}), ("ddqn", "breakout", {}),
+                           ("bcq", "breakout", {}), ("bc", "breakout", {}),
+                           ("pebl_sac", "maze2d", {"heads": 15}),
+                           ("pebl_sac", "halfcheetah", {"heads": 15}), ("sac", "maze2d", {})]:
+        opts = options if name.startswith("pebl") else [x for x in options
+                                                         if x in ("float32", "compile")]
+        cases += [(name, shape, o, opt) for opt in opts]
     if args.only:
         cases = [c for c in cases if c[0] in args.only.split(",")]
-    rows = [bench(name, shape, o, args.seconds, args.device) for name, shape, o in cases]
+    rate32 = matmul_rate(torch.float32, device=args.device)
+    rate16 = matmul_rate(torch.bfloat16, device=args.device)
+    rows = [bench(name, shape, o, opt, args.seconds, args.device) for name, shape, o, opt in cases]
+    rate32 = max(rate32, matmul_rate(torch.float32, device=args.device))  # before and after
+    rate16 = max(rate16, matmul_rate(torch.bfloat16, device=args.device))
     print(f"machine: {machine_info(args.device)}")
-    print(f"float32 matmul (1024^3): {rate32:.1f} GFLOP/s")
-    print(f"{'algo':<10} {'shape':<12} {'updates/s':>10} {'ms':>8} {'GFLOP/upd':>10} "
-          f"{'GFLOP/s':>9} {'ratio':>7}")
+    print(f"float32 matmul (1024^3): {rate32:.1f} GFLOP/s; bfloat16: {rate16:.1f} GFLOP/s")
+    print(f"{'algo':<10} {'shape':<12} {'option':<13} {'updates/s':>10} {'ms':>8} "
+          f"{'GFLOP/upd':>10} {'GFLOP/s':>9} {'/f32 rate':>9} {'/bf16 rate':>10}")
     for r in rows:
         r["ratio_to_matmul"] = r["achieved_gflops"] / rate32
-        print(f"{r['algo']:<10} {r['shape']:<12} {r['updates_per_s']:>10.2f} "
-              f"{r['ms_per_update']:>8.2f} "
-              f"{r['gflop_per_update']:>10.3f} {r['achieved_gflops']:>9.1f} "
-              f"{r['ratio_to_matmul']:>7.1%}")
+        bf16 = "bf16" in r["option"]
+        r["ratio_to_bf16_matmul"] = r["achieved_gflops"] / rate16 if bf16 else None
+        print(f"{r['algo']:<10} {r['shape']:<12} {r['option']:<13} {r['updates_per_s']:>10.2f} "
+              f"{r['ms_per_update']:>8.2f} {r['gflop_per_update']:>10.3f} "
+              f"{r['achieved_gflops']:>9.1f} {r['ratio_to_matmul']:>9.1%} "
+              + (f"{r['ratio_to_bf16_matmul']:>10.1%}" if bf16 else f"{'':>10}"))
     if args.json:
-        Path(args.json).write_text(json.dumps({"matmul_gflops_f32": rate32, "rows": rows,
+        Path(args.json).write_text(json.dumps({"matmul_gflops_f32": rate32,
+                                               "matmul_gflops_bf16": rate16, "rows": rows,
                                                "machine": machine_info(args.device)}, indent=2))
 
 
