@@ -43,12 +43,14 @@ class EnsembleLinear(nn.Module):
         if detach_weights:
             weight, bias = weight.detach(), bias.detach()
         if x.dim() == 2:
-            if self.in_features < self.out_features:
-                # Narrow shared input (e.g. SAC's (s, a)): one batched matmul on the input
-                # broadcast to every head gives the [H, B, out] layout directly.
+            tracked = torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad)
+            if self.in_features < self.out_features or not tracked:
+                # The input broadcast to every head: one batched matmul writes [H, B, out]
+                # directly (no weight permute, no transposed output to copy).
                 x = x.unsqueeze(0).expand(self.heads, -1, -1)
             else:
-                # Wide shared input (e.g. conv features): one (B, in) x (in, H*out) matmul.
+                # Wide shared input with gradients (e.g. conv features): one
+                # (B, in) x (in, H*out) matmul, whose backward gives dx as one matmul too.
                 out = x @ weight.permute(1, 0, 2).reshape(self.in_features, -1)
                 out = out.view(x.shape[0], self.heads, self.out_features).transpose(0, 1)
                 return out + bias
