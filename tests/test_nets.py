@@ -88,3 +88,19 @@ def test_mean_std_unbiased():
     assert mean.item() == 3.0
     expected = (((1 - 3) ** 2 + (2 - 3) ** 2 + 0 + (6 - 3) ** 2) / 3) ** 0.5
     assert abs(std.item() - expected) < 1e-6
+
+
+def test_ensemble_linear_paths_agree_with_and_without_gradients():
+    # A wide shared input takes the (B, in) x (in, H*out) matmul when gradients flow and the
+    # broadcast batched matmul when they do not: both are the same H linear maps.
+    from pebl.nets.ensemble import EnsembleLinear
+
+    torch.manual_seed(0)
+    layer = EnsembleLinear(3, 64, 8)
+    x = torch.randn(5, 64, requires_grad=True)
+    with_grad = layer(x)
+    with torch.no_grad():
+        without = layer(x)
+    per_head = torch.stack([x @ layer.weight[h] + layer.bias[h] for h in range(3)])
+    torch.testing.assert_close(with_grad, per_head, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(without, per_head, rtol=1e-5, atol=1e-5)
