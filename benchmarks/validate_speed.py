@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import csv
 import json
 import sys
 import time
@@ -112,16 +113,17 @@ def run_train(args: argparse.Namespace) -> dict:
         run_dir = Path(args.runs_dir) / f"{label}_seed{seed}"
         t = time.time()
         result = run_training("pebl_ddqn", dataset, run_dir, cfg)
-        last = result["learning_curve"][-1] if result.get("learning_curve") else {}
+        with open(run_dir / "metrics.csv") as f:  # the last logged training metrics
+            last = {k: float(v) for k, v in list(csv.DictReader(f))[-1].items() if v}
         row = {"option": label, "seed": seed, "return_mean": result["return_mean"],
                "overestimation_mean": (result.get("overestimation") or {}).get("mean"),
                "q_data_mean": last.get("q_data_mean"), "loss": last.get("loss"),
-               "wall_s": time.time() - t}
+               "sigma_data": last.get("sigma_data"), "wall_s": time.time() - t}
         rows.append(row)
         print(json.dumps(row))
     ref = [r for r in rows if r["option"] == "float32"]
     verdict = {}
-    for key in ("return_mean", "q_data_mean", "overestimation_mean"):
+    for key in ("return_mean", "q_data_mean", "sigma_data", "overestimation_mean"):
         vals = [r[key] for r in ref if r[key] is not None]
         if not vals:
             continue
