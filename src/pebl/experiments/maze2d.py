@@ -122,6 +122,14 @@ def run_grid(args: argparse.Namespace, profile: Profile) -> None:
 
 
 # --------------------------------------------------------------------------- aggregation
+def speed_label(result: dict) -> str:
+    """How a run's updates were computed: ``float32`` (the reference), ``compile``, ``bf16``..."""
+    tc = result.get("train_config") or {}
+    parts = (["compile"] if tc.get("compile") else []) + (
+        ["bf16"] if tc.get("precision", "float32") != "float32" else [])
+    return "+".join(parts) or "float32"
+
+
 def aggregate(results: Path) -> dict:
     """``summary.json``, ``summary.md`` (beside the thesis and CORL) and ``curves.png``."""
     from pebl.io import atomic_path, write_json
@@ -141,16 +149,18 @@ def aggregate(results: Path) -> dict:
             "episodes": sorted({r["episodes"] for r in runs}),
             "normalized_score_mean": score[0], "normalized_score_ci95": [score[1], score[2]],
             "return_mean": sum(r["return_mean"] for r in runs) / len(runs),
+            "speed_options": sorted({speed_label(r) for r in runs}),
             "thesis": THESIS.get(algo, (None,) * 3)[MAZES.index(maze)] if maze in MAZES
             else None,
         })
     write_json(results / "summary.json", summary)
-    lines = ["| maze | algo | seeds | steps | normalised score (95% CI) | thesis |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| maze | algo | seeds | steps | update | normalised score (95% CI) | thesis |",
+             "|---|---|---|---|---|---|---|"]
     for e in summary:
         thesis = "—" if e["thesis"] is None else f"{e['thesis']:.1f}"
         lines.append(f"| {e['maze']} | {e['algo']} | {len(e['seeds'])} | "
                      f"{'/'.join(map(str, e['gradient_steps']))} | "
+                     f"{', '.join(e['speed_options'])} | "
                      f"{e['normalized_score_mean']:.1f} [{e['normalized_score_ci95'][0]:.1f}, "
                      f"{e['normalized_score_ci95'][1]:.1f}] | {thesis} |")
     lines += ["", "CORL final normalised scores (4 seeds): " + "; ".join(
