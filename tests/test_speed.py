@@ -71,3 +71,15 @@ def test_speed_options_enter_a_run_identity_only_when_set():
     assert "compile" not in default and "precision" not in default and "progress" not in default
     fast = run_identity_config(TrainConfig(compile=True, precision="bf16"))
     assert fast["compile"] is True and fast["precision"] == "bf16"
+
+
+def test_a_copied_algorithm_does_not_share_the_original_wrappers():
+    ref, fast = _pair(SpeedOptions(precision="bf16"))
+    batch = _sac_batch()
+    fast.update(batch)
+    twin = copy.deepcopy(fast)
+    assert twin._fast == {}
+    twin.update(batch)  # steps the twin's own networks, not the original's
+    a = [p.detach() for p in fast.critic.parameters()]
+    b = [p.detach() for p in twin.critic.parameters()]
+    assert any(not torch.equal(x, y) for x, y in zip(a, b, strict=True))

@@ -48,6 +48,10 @@ class Algorithm:
         """Run the heavy maths of :meth:`update` compiled and/or in bf16 (``pebl.speed``)."""
         self.speed, self._fast = options, {}
 
+    def __getstate__(self) -> dict[str, Any]:
+        # Copies (deepcopy, pickle) rebuild their own wrappers: a cached one is bound to self.
+        return {**self.__dict__, "_fast": {}}
+
     def fast(self, fn: Any) -> Any:
         """``fn`` (a method holding an update's forward maths) under the speed options."""
         key = fn.__name__
