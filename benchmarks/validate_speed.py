@@ -111,14 +111,13 @@ def run_train(args: argparse.Namespace) -> dict:
                           tensorboard=False, compile=option.compile,
                           precision=option.precision)
         run_dir = Path(args.runs_dir) / f"{label}_seed{seed}"
-        t = time.time()
         result = run_training("pebl_ddqn", dataset, run_dir, cfg)
         with open(run_dir / "metrics.csv") as f:  # the last logged training metrics
             last = {k: float(v) for k, v in list(csv.DictReader(f))[-1].items() if v}
         row = {"option": label, "seed": seed, "return_mean": result["return_mean"],
                "overestimation_mean": (result.get("overestimation") or {}).get("mean"),
                "q_data_mean": last.get("q_data_mean"), "loss": last.get("loss"),
-               "sigma_data": last.get("sigma_data"), "wall_s": time.time() - t}
+               "sigma_data": last.get("sigma_data"), "wall_s": result.get("wall_time_s")}
         rows.append(row)
         print(json.dumps(row))
     ref = [r for r in rows if r["option"] == "float32"]

@@ -25,9 +25,15 @@ class EnsembleLinear(nn.Module):
     Each head is initialised exactly like ``nn.Linear`` (uniform in ±1/sqrt(in)).
     """
 
-    def __init__(self, heads: int, in_features: int, out_features: int) -> None:
+    def __init__(
+        self, heads: int, in_features: int, out_features: int, float32_output: bool = False
+    ) -> None:
         super().__init__()
         self.heads, self.in_features, self.out_features = heads, in_features, out_features
+        # Under bf16 autocast an output layer still runs in float32 (pebl.speed): Q-values are
+        # sums of a head and beta times its prior, and bf16's 8-bit mantissa would round them
+        # by ~0.4 %, about the size of the TD errors and of the heads' spread.
+        self.float32_output = float32_output
         self.weight = nn.Parameter(torch.empty(heads, in_features, out_features))
         self.bias = nn.Parameter(torch.empty(heads, 1, out_features))
         self.reset_parameters()
@@ -39,6 +45,12 @@ class EnsembleLinear(nn.Module):
 
     def forward(self, x: Tensor, detach_weights: bool = False) -> Tensor:
         """``detach_weights``: no gradient to this layer's weights (it still flows to ``x``)."""
+        if self.float32_output and torch.is_autocast_enabled(x.device.type):
+            with torch.autocast(x.device.type, enabled=False):
+                return self._forward(x.float(), detach_weights)
+        return self._forward(x, detach_weights)
+
+    def _forward(self, x: Tensor, detach_weights: bool) -> Tensor:
         weight, bias = self.weight, self.bias
         if detach_weights:
             weight, bias = weight.detach(), bias.detach()
@@ -77,8 +89,9 @@ class EnsembleMLP(nn.Module):
         sizes = [in_features, *hidden, out_features]
         layers: list[nn.Module] = []
         for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
-            layers.append(EnsembleLinear(heads, a, b))
-            if i < len(sizes) - 2:
+            last = i == len(sizes) - 2
+            layers.append(EnsembleLinear(heads, a, b, float32_output=last))
+            if not last:
                 layers.append(activation())
         self.net = nn.Sequential(*layers)
         self.heads = heads

@@ -4,18 +4,32 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import torch
 from torch import Tensor, nn
 
 from pebl.nets.ensemble import RandomizedPriorEnsemble
 from pebl.nets.torso import MinAtarTorso
 
 
+class Float32OutputLinear(nn.Linear):
+    """``nn.Linear`` (same parameters and state-dict keys) that runs in float32 even under
+    bf16 autocast: output layers produce the values, logits and log-stds that targets, losses
+    and log-probabilities are computed from (pebl.speed)."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        if torch.is_autocast_enabled(x.device.type):
+            with torch.autocast(x.device.type, enabled=False):
+                return super().forward(x.float())
+        return super().forward(x)
+
+
 def mlp(in_features: int, hidden: Sequence[int], out_features: int, activation=nn.ELU) -> nn.Module:
     sizes = [in_features, *hidden, out_features]
     layers: list[nn.Module] = []
     for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
-        layers.append(nn.Linear(a, b))
-        if i < len(sizes) - 2:
+        last = i == len(sizes) - 2
+        layers.append((Float32OutputLinear if last else nn.Linear)(a, b))
+        if not last:
             layers.append(activation())
     return nn.Sequential(*layers)
 
