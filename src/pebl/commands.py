@@ -139,9 +139,11 @@ def train_arguments(p: argparse.ArgumentParser) -> None:
 
 def speed_arguments(p: argparse.ArgumentParser) -> None:
     """The speed options of ``pebl.speed`` (off by default: the exact float32 update)."""
+    from pebl.speed import PRECISIONS
+
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the update's forward maths (first update compiles)")
-    p.add_argument("--precision", choices=["float32", "bf16"], default="float32",
+    p.add_argument("--precision", choices=PRECISIONS, default="float32",
                    help="bf16: bfloat16 autocast for networks; targets/losses stay float32")
 
 

@@ -39,6 +39,17 @@ class SpeedOptions:
             raise PeblError(f"unknown precision {self.precision!r}; valid: {', '.join(PRECISIONS)}")
 
 
+def in_float32(forward: Callable[[Tensor], Tensor], x: Tensor) -> Tensor:
+    """``forward(x)`` in float32 even under bf16 autocast: for output layers, whose values,
+    logits and log-stds feed targets, losses and log-probabilities. Q-values are a head plus
+    beta times its prior, and bf16's 8-bit mantissa would round them by ~0.4 %, about the size
+    of the TD errors and of the heads' spread."""
+    if torch.is_autocast_enabled(x.device.type):
+        with torch.autocast(x.device.type, enabled=False):
+            return forward(x.float())
+    return forward(x)
+
+
 def _to_float32(out: Any) -> Any:
     if isinstance(out, Tensor):
         return out.float() if out.is_floating_point() else out

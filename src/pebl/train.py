@@ -59,7 +59,7 @@ class TrainConfig:
 # Settings that do not change the numbers, or (speed options) that are named in a run's
 # identity only when set, so runs made before the options existed still resume and match.
 _NOT_IN_IDENTITY = ("progress",)
-_IN_IDENTITY_WHEN_SET = {"compile": False, "precision": "float32"}
+_IN_IDENTITY_WHEN_SET = {k: getattr(TrainConfig(), k) for k in ("compile", "precision")}
 
 
 def run_identity_config(cfg: TrainConfig) -> dict[str, Any]:

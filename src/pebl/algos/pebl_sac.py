@@ -49,7 +49,6 @@ from pebl.nets.policies import (
     LogScalar,
     flat_obs,
     optimize,
-    policy_samples_from_noise,
     polyak_update,
 )
 
@@ -117,24 +116,6 @@ class PeblSAC(SAC):
         if cfg.backup_entropy:
             bound = bound - self.alpha.value * next_log_pi
         return reward + cfg.gamma * (1.0 - terminal) * bound
-
-    def forward_terms(
-        self, obs: Tensor, action: Tensor, next_obs: Tensor, noise: Tensor
-    ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-        """Every network evaluation of one step (no random draws, no optimizer: compilable).
-
-        Returns log pi(a~|s), log pi(a'|s'), Q(s, a) ``[2, H, B]`` with its graph to the critics'
-        weights, m(s, a~) ``[H, B]`` with its graph to the actor only (critic weights detached),
-        and the target critics' m'(s', a') ``[H, B]`` without graph.
-        """
-        pi, log_pi, next_pi, next_log_pi = (
-            t[:, 0] for t in policy_samples_from_noise(self.actor, noise, obs, next_obs)
-        )
-        q_data = self.critic(obs, action)
-        m_pi = per_head_min(self.critic(obs, pi, detach_weights=True))
-        with torch.no_grad():
-            m_next = per_head_min(self.critic_target(next_obs, next_pi))
-        return log_pi, next_log_pi, q_data, m_pi, m_next
 
     def update(self, batch: Batch) -> dict[str, Tensor]:
         cfg = self.config

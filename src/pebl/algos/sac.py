@@ -165,25 +165,30 @@ class SAC(Algorithm):
     def forward_terms(
         self, obs: Tensor, action: Tensor, next_obs: Tensor, noise: Tensor
     ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-        """Every network evaluation of one step (compilable). Returns log pi(a~|s),
-        log pi(a'|s'), Q(s, a) ``[2, B]`` (graph to the critics), min_j Q^j(s, a~) ``[B]``
-        (graph to the actor only) and min_j Q'^j(s', a') ``[B]`` (no graph)."""
+        """Every network evaluation of one step (no random draws, no optimizer: compilable).
+
+        Returns log pi(a~|s), log pi(a'|s'), Q(s, a) ``[2, H, B]`` with its graph to the critics'
+        weights, the per-head minimum over the two critics m(s, a~) ``[H, B]`` with its graph
+        to the actor only (critic weights detached), and the target critics' m'(s', a')
+        ``[H, B]`` without graph. (SAC: H = 1; PEBL SAC: the ensemble's H.)
+        """
         pi, log_pi, next_pi, next_log_pi = (
             t[:, 0] for t in policy_samples_from_noise(self.actor, noise, obs, next_obs)
         )
-        q_data = self.critic(obs, action)[:, 0]
-        q_pi = self.critic(obs, pi, detach_weights=True).min(0).values[0]
+        q_data = self.critic(obs, action)
+        m_pi = self.critic(obs, pi, detach_weights=True).min(0).values
         with torch.no_grad():
-            q_next = self.critic_target(next_obs, next_pi).min(0).values[0]
-        return log_pi, next_log_pi, q_data, q_pi, q_next
+            m_next = self.critic_target(next_obs, next_pi).min(0).values
+        return log_pi, next_log_pi, q_data, m_pi, m_next
 
     def update(self, batch: Batch) -> dict[str, Tensor]:
         cfg = self.config
         obs, next_obs = flat_obs(batch.obs), flat_obs(batch.next_obs)
         noise = self.rng.normal(2 * obs.shape[0], 1, self.act_dim)
-        log_pi, next_log_pi, q_data, q_pi, q_next = self.fast(self.forward_terms)(
+        log_pi, next_log_pi, q_data, m_pi, m_next = self.fast(self.forward_terms)(
             obs, batch.action, next_obs, noise
         )
+        q_data, q_pi, q_next = q_data[:, 0], m_pi[0], m_next[0]  # one head: [2, B], [B], [B]
         metrics: dict[str, Tensor] = {}
         alpha = self.temperature_step(log_pi, metrics)
         actor_loss = (alpha * log_pi - q_pi).mean()

@@ -15,6 +15,8 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import Tensor, nn
 
+from pebl.speed import in_float32
+
 Activation = Callable[[], nn.Module]
 
 
@@ -30,10 +32,7 @@ class EnsembleLinear(nn.Module):
     ) -> None:
         super().__init__()
         self.heads, self.in_features, self.out_features = heads, in_features, out_features
-        # Under bf16 autocast an output layer still runs in float32 (pebl.speed): Q-values are
-        # sums of a head and beta times its prior, and bf16's 8-bit mantissa would round them
-        # by ~0.4 %, about the size of the TD errors and of the heads' spread.
-        self.float32_output = float32_output
+        self.float32_output = float32_output  # an output layer: float32 under bf16 autocast
         self.weight = nn.Parameter(torch.empty(heads, in_features, out_features))
         self.bias = nn.Parameter(torch.empty(heads, 1, out_features))
         self.reset_parameters()
@@ -45,9 +44,8 @@ class EnsembleLinear(nn.Module):
 
     def forward(self, x: Tensor, detach_weights: bool = False) -> Tensor:
         """``detach_weights``: no gradient to this layer's weights (it still flows to ``x``)."""
-        if self.float32_output and torch.is_autocast_enabled(x.device.type):
-            with torch.autocast(x.device.type, enabled=False):
-                return self._forward(x.float(), detach_weights)
+        if self.float32_output:
+            return in_float32(lambda v: self._forward(v, detach_weights), x)
         return self._forward(x, detach_weights)
 
     def _forward(self, x: Tensor, detach_weights: bool) -> Tensor:

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-import torch
 from torch import Tensor, nn
 
 from pebl.nets.ensemble import RandomizedPriorEnsemble
 from pebl.nets.torso import MinAtarTorso
+from pebl.speed import in_float32
 
 
 class Float32OutputLinear(nn.Linear):
@@ -17,10 +17,7 @@ class Float32OutputLinear(nn.Linear):
     and log-probabilities are computed from (pebl.speed)."""
 
     def forward(self, x: Tensor) -> Tensor:
-        if torch.is_autocast_enabled(x.device.type):
-            with torch.autocast(x.device.type, enabled=False):
-                return super().forward(x.float())
-        return super().forward(x)
+        return in_float32(super().forward, x)
 
 
 def mlp(in_features: int, hidden: Sequence[int], out_features: int, activation=nn.ELU) -> nn.Module:
