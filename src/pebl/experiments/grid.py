@@ -30,6 +30,14 @@ def reuse_result(path: Path, steps: int, episodes: int) -> bool:
     return True
 
 
+def speed_label(result: dict) -> str:
+    """How a run's updates were computed: ``float32`` (the reference), ``compile``, ``bf16``..."""
+    tc = result.get("train_config") or {}
+    parts = (["compile"] if tc.get("compile") else []) + (
+        ["bf16"] if tc.get("precision", "float32") != "float32" else [])
+    return "+".join(parts) or "float32"
+
+
 def _list_of(kind: Callable[[str], object], what: str) -> Callable[[str], tuple]:
     def parse(text: str) -> tuple:
         try:

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pebl.errors import PeblError
-from pebl.experiments.grid import int_list, name_list, reuse_result, schedule
+from pebl.experiments.grid import int_list, name_list, reuse_result, schedule, speed_label
 from pebl.experiments.stats import bootstrap_ci
 
 MAZES = ("umaze", "medium", "large")
@@ -122,14 +122,6 @@ def run_grid(args: argparse.Namespace, profile: Profile) -> None:
 
 
 # --------------------------------------------------------------------------- aggregation
-def speed_label(result: dict) -> str:
-    """How a run's updates were computed: ``float32`` (the reference), ``compile``, ``bf16``..."""
-    tc = result.get("train_config") or {}
-    parts = (["compile"] if tc.get("compile") else []) + (
-        ["bf16"] if tc.get("precision", "float32") != "float32" else [])
-    return "+".join(parts) or "float32"
-
-
 def aggregate(results: Path) -> dict:
     """``summary.json``, ``summary.md`` (beside the thesis and CORL) and ``curves.png``."""
     from pebl.io import atomic_path, write_json

@@ -15,7 +15,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pebl.errors import PeblError
-from pebl.experiments.grid import float_list, int_list, name_list, reuse_result, schedule
+from pebl.experiments.grid import (
+    float_list,
+    int_list,
+    name_list,
+    reuse_result,
+    schedule,
+    speed_label,
+)
 from pebl.experiments.stats import bootstrap_ci
 
 ALGOS = ("bc", "ddqn", "bcq", "pebl_ddqn")
@@ -148,6 +155,7 @@ def aggregate(results: Path) -> dict:
             "gradient_steps": sorted({r["gradient_steps"] for r in runs}),
             "episodes": sorted({r["episodes"] for r in runs}),
             "return_mean": ret[0], "return_mean_ci95": [ret[1], ret[2]],
+            "speed_options": sorted({speed_label(r) for r in runs}),
         }
         if runs[0].get("overestimation"):
             over = bootstrap_ci([r["overestimation"]["mean"] for r in runs])
@@ -160,15 +168,16 @@ def aggregate(results: Path) -> dict:
         summary.append(entry)
     write_json(results / "summary.json", summary)
 
-    lines = ["| game | algo | ε | seeds | steps | return (95% CI) | over-est. mean | "
-             "over-est. lower bound |", "|---|---|---|---|---|---|---|---|"]
+    lines = ["| game | algo | ε | seeds | steps | update | return (95% CI) | over-est. mean | "
+             "over-est. lower bound |", "|---|---|---|---|---|---|---|---|---|"]
     def fmt(e: dict, key: str) -> str:
         return f"{e[key]:+.2f}" if key in e else "—"
 
     for e in summary:
         lines.append(
             f"| {e['game']} | {e['algo']} | {e['epsilon']:g} | {len(e['seeds'])} | "
-            f"{'/'.join(map(str, e['gradient_steps']))} | {e['return_mean']:.2f} "
+            f"{'/'.join(map(str, e['gradient_steps']))} | {', '.join(e['speed_options'])} | "
+            f"{e['return_mean']:.2f} "
             f"[{e['return_mean_ci95'][0]:.2f}, {e['return_mean_ci95'][1]:.2f}] | "
             f"{fmt(e, 'overestimation_mean')} | {fmt(e, 'overestimation_lower')} |")
     with atomic_path(results / "summary.md") as tmp:
