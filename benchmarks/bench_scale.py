@@ -42,12 +42,6 @@ def maze2d_like(n: int, seed: int = 0) -> Transitions:
     )
 
 
-def held_bytes(data: Transitions, masks: torch.Tensor, sampler: Sampler) -> int:
-    tensors = [data.observations, data.actions, data.rewards, data.terminals, data.timeouts,
-               data.next_observations, *data.infos.values(), masks, sampler._terminal]
-    return sum(t.numel() * t.element_size() for t in tensors)
-
-
 def raw_float32_bytes(data: Transitions) -> int:
     n = len(data)
     cols = data.observations[0].numel() + data.actions[0].numel() + 3  # + reward, flags
@@ -81,11 +75,11 @@ def main() -> None:
     rate = matmul_rate()
     out = []
     base = None
-    for n, (data, masks, sampler) in setups.items():
+    for n, (data, _masks, sampler) in setups.items():
         r = rows[n]
         sample, update = float(np.median(r["sample_s"])), float(np.median(r["update_s"]))
         base = base or update
-        held, raw = held_bytes(data, masks, sampler), raw_float32_bytes(data)
+        held, raw = sampler.held_bytes(), raw_float32_bytes(data)
         row = {"size": n, "sample_us": 1e6 * sample, "update_ms": 1e3 * update,
                "update_vs_smallest": update / base, "held_mb": held / 2**20,
                "raw_float32_mb": raw / 2**20, "memory_ratio": held / raw}

@@ -35,7 +35,7 @@ from bench_updates import SHAPES, make_batch  # noqa: E402
 
 from pebl import algos  # noqa: E402
 from pebl.provenance import command_line, machine_info, package_versions  # noqa: E402
-from pebl.speed import SpeedOptions  # noqa: E402
+from pebl.speed import SpeedOptions, last_gradients, relative_difference  # noqa: E402
 
 OPTIONS = {
     "compile": (SpeedOptions(compile=True), 1e-4, 1e-4),
@@ -43,19 +43,6 @@ OPTIONS = {
     "compile+bf16": (SpeedOptions(compile=True, precision="bf16"), 0.02, 0.05),
 }
 CASES = [("pebl_ddqn", "breakout", 10), ("pebl_sac", "maze2d", 15), ("pebl_sac", "halfcheetah", 15)]
-
-
-def _grads(algo) -> list[torch.Tensor]:
-    """The gradients the last update stepped on (each optimizer's, after clipping)."""
-    return [p.grad.detach().clone() for m in algo.modules() for p in m.parameters()
-            if p.grad is not None]
-
-
-def _rel(a: list[torch.Tensor], b: list[torch.Tensor]) -> float:
-    """``||a - b|| / ||b||`` over all tensors together."""
-    num = sum(float((x - y).pow(2).sum()) for x, y in zip(a, b, strict=True))
-    den = sum(float(y.pow(2).sum()) for y in b)
-    return (num / den) ** 0.5
 
 
 def agreement(name: str, shape: str, heads: int, option: SpeedOptions, updates: int = 5) -> dict:
@@ -73,7 +60,8 @@ def agreement(name: str, shape: str, heads: int, option: SpeedOptions, updates: 
             loss_diff = max(abs(float(m_ref[key]) - float(m_opt[key]))
                             / max(abs(float(m_ref[key])), 1e-8) for key in losses)
             tag = "first" if k == 0 else f"after_{updates}"
-            out[f"grad_rel_diff_{tag}"] = _rel(_grads(opt), _grads(ref))
+            out[f"grad_rel_diff_{tag}"] = relative_difference(last_gradients(opt),
+                                                              last_gradients(ref))
             out[f"loss_rel_diff_{tag}"] = loss_diff
     return out
 

@@ -11,7 +11,7 @@ import torch
 from pebl import algos
 from pebl.data import Batch
 from pebl.errors import PeblError
-from pebl.speed import SpeedOptions
+from pebl.speed import SpeedOptions, last_gradients, relative_difference
 from pebl.train import TrainConfig, run_identity_config
 
 
@@ -21,15 +21,6 @@ def _sac_batch(n: int = 64, heads: int = 4) -> Batch:
                  next_obs=torch.randn(n, 4, generator=g), reward=torch.rand(n, generator=g),
                  terminal=(torch.rand(n, generator=g) > 0.9).float(),
                  mask=torch.rand(n, heads, generator=g) < 0.8)
-
-
-def _grads(algo) -> list[torch.Tensor]:
-    return [p.grad.clone() for m in algo.modules() for p in m.parameters() if p.grad is not None]
-
-
-def _rel(a, b) -> float:
-    num = sum(float((x - y).pow(2).sum()) for x, y in zip(a, b, strict=True))
-    return (num / sum(float(y.pow(2).sum()) for y in b)) ** 0.5
 
 
 def _pair(option: SpeedOptions):
@@ -45,7 +36,7 @@ def test_bf16_update_close_to_float32_and_weights_stay_float32():
     ref, fast = _pair(SpeedOptions(precision="bf16"))
     batch = _sac_batch()
     m_ref, m_fast = ref.update(batch), fast.update(batch)
-    rel = _rel(_grads(fast), _grads(ref))
+    rel = relative_difference(last_gradients(fast), last_gradients(ref))
     assert 0 < rel < 0.05  # differs (bf16 is really used) but stays close
     assert abs(float(m_fast["critic_loss"]) / float(m_ref["critic_loss"]) - 1) < 0.05
     assert all(p.dtype == torch.float32 for m in fast.modules() for p in m.parameters())
@@ -57,7 +48,7 @@ def test_compiled_update_matches_eager():
     batch = _sac_batch()
     for _ in range(2):
         m_ref, m_fast = ref.update(batch), fast.update(batch)
-    assert _rel(_grads(fast), _grads(ref)) < 1e-4
+    assert relative_difference(last_gradients(fast), last_gradients(ref)) < 1e-4
     assert abs(float(m_fast["critic_loss"]) - float(m_ref["critic_loss"])) < 1e-4
 
 

@@ -72,3 +72,18 @@ def accelerate(fn: Callable[..., Any], options: SpeedOptions, device: torch.devi
         return _to_float32(out)
 
     return torch.compile(run, dynamic=False) if options.compile else run
+
+
+# --------------------------------------------------------------------------- validation helpers
+def last_gradients(algo: Any) -> list[Tensor]:
+    """The gradients an algorithm's last update stepped on (each optimizer's, after clipping),
+    in module order: what the agreement checks compare between a reference and an option."""
+    return [p.grad.detach().clone() for m in algo.modules() for p in m.parameters()
+            if p.grad is not None]
+
+
+def relative_difference(a: list[Tensor], b: list[Tensor]) -> float:
+    """``||a - b|| / ||b||`` over all tensors together (``b`` is the reference)."""
+    num = sum(float((x - y).double().pow(2).sum()) for x, y in zip(a, b, strict=True))
+    den = sum(float(y.double().pow(2).sum()) for y in b)
+    return (num / den) ** 0.5

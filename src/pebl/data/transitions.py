@@ -384,6 +384,15 @@ class Sampler:
     def __len__(self) -> int:
         return len(self.data)
 
+    def held_bytes(self) -> int:
+        """Bytes of every tensor the sampler holds (data set, masks, converted flags)."""
+        d = self.data
+        tensors = [d.observations, d.actions, d.rewards, d.terminals, d.timeouts,
+                   d.next_observations, *d.infos.values(), self._terminal]
+        if self.masks is not None:
+            tensors.append(self.masks)
+        return sum(t.numel() * t.element_size() for t in tensors)
+
     def sample(self) -> Batch:
         idx = torch.randint(len(self.data), (self.batch_size,), generator=self.generator)
         idx = idx.to(self.device)
