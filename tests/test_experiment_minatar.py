@@ -32,3 +32,15 @@ def test_tiny_grid_runs_resumes_and_aggregates(tmp_path, tiny_expert_file):
     data = json.loads(runs[1].read_text())
     assert data["dataset"]["epsilon"] == 0.5 and data["dataset"]["size"] == 2000
     assert main(["plot", "minatar", "--results", str(tmp_path / "results")]) == 0
+
+
+def test_results_live_in_one_directory_per_profile(capsys):
+    from pathlib import Path
+
+    from pebl.experiments.runner import results_dir
+
+    assert results_dir("minatar", "small", None) == Path("results/minatar/small")
+    assert results_dir("maze2d", "full", "elsewhere") == Path("elsewhere")
+    assert main(["plot", "minatar", "--profile", "nope"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "unknown profile 'nope'" in err and "medium" in err

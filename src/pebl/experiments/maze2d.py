@@ -3,7 +3,7 @@
 Each maze has one data set regenerated with the D4RL recipe (data seed 0, 1M / 2M / 4M steps,
 as D4RL ships one file per maze); each (maze, algorithm, seed) run trains on it and writes one
 result JSON (SPEC §9) with the final-step normalised score over the profile's episodes to
-``results/maze2d/runs/``. Rerunning skips finished runs and resumes killed ones.
+``results/maze2d/<profile>/runs/``. Rerunning skips finished runs and resumes killed ones.
 ``pebl plot maze2d`` aggregates them into a table beside the thesis's and CORL's numbers, and
 learning curves (return and Q statistics against steps, thesis Figure 7.7 style).
 """
@@ -67,7 +67,7 @@ def add_grid_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes", type=int, default=None)
     p.add_argument("--data-dir", default="data/maze2d")
     p.add_argument("--runs-dir", default="runs/maze2d")
-    p.add_argument("--results", default="results/maze2d")
+    p.add_argument("--results", default=None, help="default: results/maze2d/<profile>")
 
 
 def run_grid(args: argparse.Namespace, profile: Profile) -> None:

@@ -3,8 +3,9 @@
 Grid: games x epsilons x seeds x algorithms. Each (game, epsilon, seed) has its own data set
 (50 000 epsilon-greedy steps of the committed expert, data seed 10000 + 1000*seed + round(100*eps)),
 shared by all algorithms. Each run writes one result JSON (SPEC §9) to
-``results/minatar/runs/``; rerunning the command skips finished runs and resumes a killed one.
-``pebl plot minatar`` (also run at the end of the grid) aggregates them into a table and figures.
+``results/minatar/<profile>/runs/``; rerunning the command skips finished runs and resumes a
+killed one. ``pebl plot minatar --profile P`` (also run at the end of the grid) aggregates them
+into a table and figures beside them.
 """
 
 from __future__ import annotations
@@ -43,7 +44,10 @@ class Profile:
 PROFILES = {
     # The thesis protocol (SPEC §8): 75k steps, 3 seeds, 9 epsilons, 250 episodes.
     "full": Profile(75_000, (0, 1, 2), THESIS_EPSILONS, 250),
-    # What this 2-core machine can run in a few sessions: see results/minatar/README.md.
+    # The thesis's 75k steps on the grid of the issue (2 seeds, 5 epsilons, 100 episodes):
+    # several sessions of this 2-core machine, see results/minatar/README.md.
+    "medium": Profile(75_000, (0, 1), (0.0, 0.2, 0.5, 0.8, 1.0), 100),
+    # What this 2-core machine can run in a session or two: see results/minatar/README.md.
     "small": Profile(15_000, (0, 1), (0.0, 0.2, 0.5, 0.8, 1.0), 100, checkpoint_every=2_500),
     # For tests and smoke runs only.
     "tiny": Profile(200, (0,), (0.5,), 3, dataset_steps=2_000, checkpoint_every=100),
@@ -70,7 +74,7 @@ def add_grid_arguments(p: argparse.ArgumentParser) -> None:
                    help="directory of <game>.pt expert files (default: the committed experts)")
     p.add_argument("--data-dir", default="data/minatar")
     p.add_argument("--runs-dir", default="runs/minatar")
-    p.add_argument("--results", default="results/minatar")
+    p.add_argument("--results", default=None, help="default: results/minatar/<profile>")
 
 
 def run_grid(args: argparse.Namespace, prof: Profile) -> None:

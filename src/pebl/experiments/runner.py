@@ -13,9 +13,19 @@ import json
 from pathlib import Path
 
 from pebl.commands import speed_arguments
+from pebl.errors import PeblError
 
 EXPERIMENTS = {"minatar": "pebl.experiments.minatar", "maze2d": "pebl.experiments.maze2d"}
-DEFAULT_RESULTS = {"minatar": "results/minatar", "maze2d": "results/maze2d"}
+
+
+def results_dir(name: str, profile: str, given: str | None) -> Path:
+    """Where an experiment's result files and aggregates live: one directory per profile, so
+    runs at different scales never mix (``reuse_result`` refuses a mismatch as well)."""
+    return Path(given) if given else Path("results") / name / profile
+
+
+PROFILE_HELP = ("full = the thesis protocol (default); medium / small = what this machine "
+                "runs; tiny = smoke test")
 
 
 def experiment_arguments(p: argparse.ArgumentParser) -> None:
@@ -26,8 +36,7 @@ def experiment_arguments(p: argparse.ArgumentParser) -> None:
         q = sub.add_parser(name, help=(module.__doc__ or "").strip().splitlines()[0],
                            description=(module.__doc__ or "").strip())
         q.add_argument("--profile", choices=list(module.PROFILES), default="full",
-                       help="full = the thesis protocol (default); small = this machine's; "
-                            "tiny = smoke test")
+                       help=PROFILE_HELP)
         module.add_grid_arguments(q)
         q.add_argument("--device", default="cpu")
         speed_arguments(q)
@@ -36,6 +45,7 @@ def experiment_arguments(p: argparse.ArgumentParser) -> None:
 
 def experiment_main(args: argparse.Namespace) -> int:
     module = importlib.import_module(EXPERIMENTS[args.name])
+    args.results = str(results_dir(args.name, args.profile, args.results))
     module.run_grid(args, module.PROFILES[args.profile])
     print(json.dumps(module.aggregate(Path(args.results))))
     return 0
@@ -43,10 +53,14 @@ def experiment_main(args: argparse.Namespace) -> int:
 
 def plot_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("name", choices=list(EXPERIMENTS))
-    p.add_argument("--results", default=None, help="default: results/<name>")
+    p.add_argument("--profile", default="full", help="whose results: " + PROFILE_HELP)
+    p.add_argument("--results", default=None, help="default: results/<name>/<profile>")
 
 
 def plot_main(args: argparse.Namespace) -> int:
     module = importlib.import_module(EXPERIMENTS[args.name])
-    print(json.dumps(module.aggregate(Path(args.results or DEFAULT_RESULTS[args.name]))))
+    if args.results is None and args.profile not in module.PROFILES:
+        raise PeblError(f"unknown profile {args.profile!r}; choose from "
+                        f"{', '.join(module.PROFILES)}")
+    print(json.dumps(module.aggregate(results_dir(args.name, args.profile, args.results))))
     return 0
