@@ -25,6 +25,10 @@ def test_tiny_grid_runs_resumes_and_aggregates(tmp_path, tiny_expert_file):
     assert "overestimation_mean" not in bc
     assert (tmp_path / "results" / "returns.png").stat().st_size > 1000
     assert (tmp_path / "results" / "overestimation.png").stat().st_size > 1000
+    # each run's training metrics are kept beside its result, and the value curves drawn
+    kept = sorted(p.stem for p in (tmp_path / "results" / "metrics").glob("*.csv"))
+    assert kept == [p.stem for p in runs]
+    assert (tmp_path / "results" / "q_curves.png").stat().st_size > 1000
     # rerunning skips finished runs (result files untouched)
     before = {p: p.stat().st_mtime_ns for p in runs}
     assert main(args) == 0

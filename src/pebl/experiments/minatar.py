@@ -3,9 +3,10 @@
 Grid: games x epsilons x seeds x algorithms. Each (game, epsilon, seed) has its own data set
 (50 000 epsilon-greedy steps of the committed expert, data seed 10000 + 1000*seed + round(100*eps)),
 shared by all algorithms. Each run writes one result JSON (SPEC §9) to
-``results/minatar/<profile>/runs/``; rerunning the command skips finished runs and resumes a
-killed one. ``pebl plot minatar --profile P`` (also run at the end of the grid) aggregates them
-into a table and figures beside them.
+``results/minatar/<profile>/runs/`` and keeps its training metrics in ``metrics/`` beside it;
+rerunning the command skips finished runs and resumes a killed one. ``pebl plot minatar
+--profile P`` (also run at the end of the grid) aggregates them into a table and figures
+beside them (return and over-estimation vs epsilon, Q on data actions vs steps).
 """
 
 from __future__ import annotations
@@ -124,9 +125,21 @@ def run_grid(args: argparse.Namespace, prof: Profile) -> None:
                                / f"seed{seed}" / algo)
                     result = run_training(algo, dataset, run_dir, cfg)
                     result["profile"] = args.profile
+                    keep_metrics(run_dir / "metrics.csv", Path(args.results), out.stem)
                     write_json(out, result)
                     print(f"[{done}/{total}] {game} eps={eps:g} seed={seed} ", end="")
                     print_result(result)
+
+
+def keep_metrics(metrics_csv: Path, results: Path, name: str) -> None:
+    """Commit-sized copy of a run's training metrics (~10 kB) beside its result file, so the
+    value curves can be redrawn from ``results/`` alone."""
+    from pebl.io import atomic_path
+
+    if metrics_csv.exists():
+        (results / "metrics").mkdir(parents=True, exist_ok=True)
+        with atomic_path(results / "metrics" / f"{name}.csv") as tmp:
+            tmp.write_bytes(metrics_csv.read_bytes())
 
 
 # --------------------------------------------------------------------------- aggregation
@@ -187,6 +200,7 @@ def aggregate(results: Path) -> dict:
     with atomic_path(results / "summary.md") as tmp:
         tmp.write_text("\n".join(lines) + "\n")
     _figures(summary, results)
+    _value_curves(rows, results)
     return {"cells": len(summary), "runs": len(rows)}
 
 
@@ -242,6 +256,55 @@ def _figures(summary: list[dict], results: Path) -> None:
     fig.tight_layout()
     with atomic_path(results / "returns.png") as tmp:
         fig.savefig(tmp, format="png", dpi=120)
+    plt.close(fig)
+
+
+def _value_curves(rows: list[dict], results: Path) -> None:
+    """``q_curves.png``: Q on the data's actions against gradient steps for the value-based
+    runs whose metrics were kept (``metrics/<run>.csv``): one panel per (game, epsilon)."""
+    import csv
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from pebl.io import atomic_path
+
+    curves: dict[tuple[str, float], list[tuple[str, int, list, list]]] = {}
+    for r in rows:
+        game, eps = r["env"].partition(":")[2], float(r["dataset"]["epsilon"])
+        path = results / "metrics" / f"{run_name(game, r['algo'], eps, r['seed'])}.csv"
+        if r["algo"] == "bc" or not path.exists():
+            continue
+        with path.open() as f:
+            points = [(int(row["step"]), float(row["q_data_mean"])) for row in csv.DictReader(f)
+                      if row.get("q_data_mean")]
+        if points:
+            steps, q = zip(*points, strict=True)
+            curves.setdefault((game, eps), []).append((r["algo"], r["seed"], steps, q))
+    if not curves:
+        return
+    games = sorted({g for g, _ in curves})
+    epsilons = sorted({e for _, e in curves})
+    colours = {"ddqn": "tab:red", "bcq": "tab:orange", "pebl_ddqn": "tab:blue"}
+    fig, axes = plt.subplots(len(games), len(epsilons), squeeze=False,
+                             figsize=(3.2 * len(epsilons), 2.8 * len(games)))
+    for i, game in enumerate(games):
+        for j, eps in enumerate(epsilons):
+            ax = axes[i][j]
+            for algo, seed, steps, q in sorted(curves.get((game, eps), [])):
+                ax.plot(steps, q, color=colours.get(algo, "k"), lw=1,
+                        label=algo if seed == min(s for a, s, *_ in curves[(game, eps)]
+                                                  if a == algo) else None)
+            ax.set(title=f"{game}, ε = {eps:g}", xlabel="gradient step")
+            if j == 0:
+                ax.set_ylabel("Q on data actions")
+            if curves.get((game, eps)):
+                ax.legend(fontsize=7)
+    fig.tight_layout()
+    with atomic_path(results / "q_curves.png") as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
     plt.close(fig)
 
 
