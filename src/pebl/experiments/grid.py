@@ -30,6 +30,17 @@ def reuse_result(path: Path, steps: int, episodes: int) -> bool:
     return True
 
 
+def keep_metrics(metrics_csv: Path, results: Path, name: str) -> None:
+    """Commit-sized copy of a run's training metrics (~10 kB) beside its result file, so the
+    value curves can be redrawn from ``results/`` alone."""
+    from pebl.io import atomic_path
+
+    if metrics_csv.exists():
+        (results / "metrics").mkdir(parents=True, exist_ok=True)
+        with atomic_path(results / "metrics" / f"{name}.csv") as tmp:
+            tmp.write_bytes(metrics_csv.read_bytes())
+
+
 def speed_label(result: dict) -> str:
     """How a run's updates were computed: ``float32`` (the reference), ``compile``, ``bf16``..."""
     tc = result.get("train_config") or {}

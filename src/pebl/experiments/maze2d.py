@@ -17,7 +17,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pebl.errors import PeblError
-from pebl.experiments.grid import int_list, name_list, reuse_result, schedule, speed_label
+from pebl.experiments.grid import (
+    int_list,
+    keep_metrics,
+    name_list,
+    reuse_result,
+    schedule,
+    speed_label,
+)
 from pebl.experiments.stats import bootstrap_ci
 
 MAZES = ("umaze", "medium", "large")
@@ -116,6 +123,7 @@ def run_grid(args: argparse.Namespace, profile: Profile) -> None:
                                       env=f"maze2d:{maze}")
                 result["profile"] = args.profile
                 result["metrics_csv"] = str(run_dir / "metrics.csv")
+                keep_metrics(run_dir / "metrics.csv", Path(args.results), out.stem)
                 write_json(out, result)
                 print(f"{maze} seed={seed} ", end="")
                 print_result(result)
@@ -180,7 +188,9 @@ def _curves(rows: list[dict], results: Path) -> None:
             if curve:
                 axes[0][col].plot([c["step"] for c in curve], [c["return_mean"] for c in curve],
                                   label=label)
-            path = Path(r.get("metrics_csv", ""))
+            # the copy kept beside the results (commit-sized), else the run directory's
+            kept = results / "metrics" / f"{run_name(maze, r['algo'], r['seed'])}.csv"
+            path = kept if kept.is_file() else Path(r.get("metrics_csv", ""))
             if path.is_file():
                 with path.open() as f:
                     data = list(csv.DictReader(f))

@@ -20,6 +20,7 @@ from pebl.errors import PeblError
 from pebl.experiments.grid import (
     float_list,
     int_list,
+    keep_metrics,
     name_list,
     reuse_result,
     schedule,
@@ -129,17 +130,6 @@ def run_grid(args: argparse.Namespace, prof: Profile) -> None:
                     write_json(out, result)
                     print(f"[{done}/{total}] {game} eps={eps:g} seed={seed} ", end="")
                     print_result(result)
-
-
-def keep_metrics(metrics_csv: Path, results: Path, name: str) -> None:
-    """Commit-sized copy of a run's training metrics (~10 kB) beside its result file, so the
-    value curves can be redrawn from ``results/`` alone."""
-    from pebl.io import atomic_path
-
-    if metrics_csv.exists():
-        (results / "metrics").mkdir(parents=True, exist_ok=True)
-        with atomic_path(results / "metrics" / f"{name}.csv") as tmp:
-            tmp.write_bytes(metrics_csv.read_bytes())
 
 
 # --------------------------------------------------------------------------- aggregation
