@@ -24,8 +24,8 @@ def results_dir(name: str, profile: str, given: str | None) -> Path:
     return Path(given) if given else Path("results") / name / profile
 
 
-PROFILE_HELP = ("full = the thesis protocol (default); medium / small = what this machine "
-                "runs; tiny = smoke test")
+PROFILE_HELP = ("full = the thesis protocol (default); medium (MinAtar) / small = what this "
+                "2-core machine runs; tiny = smoke test")
 
 
 def experiment_arguments(p: argparse.ArgumentParser) -> None:
