@@ -31,8 +31,8 @@ def reuse_result(path: Path, steps: int, episodes: int) -> bool:
 
 
 def keep_metrics(metrics_csv: Path, results: Path, name: str) -> None:
-    """Commit-sized copy of a run's training metrics (~10 kB) beside its result file, so the
-    value curves can be redrawn from ``results/`` alone."""
+    """Commit-sized copy of a run's training metrics (~4 kB a MinAtar small run) beside its
+    result file, so the value curves can be redrawn from ``results/`` alone."""
     from pebl.io import atomic_path
 
     if metrics_csv.exists():

@@ -283,10 +283,11 @@ def _value_curves(rows: list[dict], results: Path) -> None:
     for i, game in enumerate(games):
         for j, eps in enumerate(epsilons):
             ax = axes[i][j]
-            for algo, seed, steps, q in sorted(curves.get((game, eps), [])):
+            labelled: set[str] = set()
+            for algo, _seed, steps, q in sorted(curves.get((game, eps), [])):
                 ax.plot(steps, q, color=colours.get(algo, "k"), lw=1,
-                        label=algo if seed == min(s for a, s, *_ in curves[(game, eps)]
-                                                  if a == algo) else None)
+                        label=None if algo in labelled else algo)  # one legend entry per algo
+                labelled.add(algo)
             ax.set(title=f"{game}, ε = {eps:g}", xlabel="gradient step")
             if j == 0:
                 ax.set_ylabel("Q on data actions")
