@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from common import count_flops, matmul_rate, time_per_call  # noqa: E402
 
 from pebl import algos  # noqa: E402
-from pebl.data import Batch  # noqa: E402
+from pebl.data import Batch, Transitions  # noqa: E402
 from pebl.provenance import machine_info  # noqa: E402
 from pebl.speed import SpeedOptions  # noqa: E402
 
@@ -60,6 +60,24 @@ def make_batch(shape: str, heads: int, device: str) -> Batch:
     )
 
 
+def attach_data_set(algo, batch: Batch, shape: str, n: int = 50_000) -> None:
+    """A MinAtar-sized data set (50k transitions) holding the batch's rows at random
+    positions, attached to the algorithm: PEBL DDQN with ``prior_torso=frozen`` gathers its
+    priors from a table over it (built here, before timing) instead of evaluating them."""
+    obs_shape, _ = SHAPES[shape]
+    g = torch.Generator().manual_seed(1)
+    index = torch.randperm(n, generator=g)[:BATCH].to(batch.obs.device)
+    obs = torch.rand(n, *obs_shape, generator=g).to(batch.obs.device) > 0.8
+    next_obs = torch.rand(n, *obs_shape, generator=g).to(batch.obs.device) > 0.8
+    obs[index], next_obs[index] = batch.obs, batch.next_obs
+    data = Transitions(observations=obs, actions=torch.zeros(n, dtype=torch.long),
+                       rewards=torch.zeros(n), terminals=torch.zeros(n, dtype=torch.bool),
+                       timeouts=torch.zeros(n, dtype=torch.bool), next_observations=next_obs)
+    batch.index = index
+    algo.attach_data(data)
+    algo.update(batch)  # builds the table
+
+
 def bench(name: str, shape: str, overrides: dict, option: str, seconds: float,
           device: str) -> dict:
     _, config_cls, _ = algos.lookup(name)
@@ -68,6 +86,8 @@ def bench(name: str, shape: str, overrides: dict, option: str, seconds: float,
     obs_shape, actions = SHAPES[shape]
     algo = algos.build(name, obs_shape, actions, config, device=device)
     batch = make_batch(shape, getattr(config, "heads", 0), device)
+    if overrides.get("prior_torso") == "frozen":
+        attach_data_set(algo, batch, shape)
     flops = count_flops(lambda: algo.update(batch))  # eager float32: the algorithm's FLOPs
     algo.set_speed(OPTIONS[option])
     sec = time_per_call(lambda: algo.update(batch), seconds=seconds, device=device)
@@ -90,7 +110,9 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     options = args.options.split(",")
     cases = []
-    for name, shape, o in [("pebl_ddqn", "breakout", {"heads": 10}), ("ddqn", "breakout", {}),
+    for name, shape, o in [("pebl_ddqn", "breakout", {"heads": 10}),
+                           ("pebl_ddqn", "breakout", {"heads": 10, "prior_torso": "frozen"}),
+                           ("ddqn", "breakout", {}),
                            ("bcq", "breakout", {}), ("bc", "breakout", {}),
                            ("pebl_sac", "maze2d", {"heads": 15}),
                            ("pebl_sac", "halfcheetah", {"heads": 15}), ("sac", "maze2d", {})]:
@@ -106,13 +128,14 @@ def main() -> None:
     rate16 = max(rate16, matmul_rate(torch.bfloat16, device=args.device))
     print(f"machine: {machine_info(args.device)}")
     print(f"float32 matmul (1024^3): {rate32:.1f} GFLOP/s; bfloat16: {rate16:.1f} GFLOP/s")
-    print(f"{'algo':<10} {'shape':<12} {'option':<13} {'updates/s':>10} {'ms':>8} "
+    print(f"{'algo':<10} {'shape':<12} {'priors':<7} {'option':<13} {'updates/s':>10} {'ms':>8} "
           f"{'GFLOP/upd':>10} {'GFLOP/s':>9} {'/f32 rate':>9} {'/bf16 rate':>10}")
     for r in rows:
         r["ratio_to_matmul"] = r["achieved_gflops"] / rate32
         bf16 = "bf16" in r["option"]
         r["ratio_to_bf16_matmul"] = r["achieved_gflops"] / rate16 if bf16 else None
-        print(f"{r['algo']:<10} {r['shape']:<12} {r['option']:<13} {r['updates_per_s']:>10.2f} "
+        print(f"{r['algo']:<10} {r['shape']:<12} {r.get('prior_torso', ''):<7} "
+              f"{r['option']:<13} {r['updates_per_s']:>10.2f} "
               f"{r['ms_per_update']:>8.2f} {r['gflop_per_update']:>10.3f} "
               f"{r['achieved_gflops']:>9.1f} {r['ratio_to_matmul']:>9.1%} "
               + (f"{r['ratio_to_bf16_matmul']:>10.1%}" if bf16 else f"{'':>10}"))

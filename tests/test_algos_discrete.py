@@ -34,7 +34,7 @@ class Fixed(torch.nn.Module):
         super().__init__()
         self.values = values
 
-    def forward(self, obs):
+    def forward(self, obs, prior=None):
         return self.values
 
 
@@ -207,3 +207,66 @@ def test_state_dict_round_trip(cls, cfg):
     ma, mb = a.update(batch), b.update(batch)
     for key in ma:
         torch.testing.assert_close(ma[key], mb[key], rtol=0, atol=0)
+
+
+def _frozen(heads=3, **kw):
+    return PeblDDQNConfig(heads=heads, hidden=(8,), prior_torso="frozen",
+                          target_update_every=10**6, **kw)
+
+
+def test_frozen_prior_torso_stays_constant_and_keeps_the_shared_initialisation():
+    torch.manual_seed(5)
+    shared = PeblDDQN(OBS, 6, PeblDDQNConfig(heads=3, hidden=(8,)))
+    torch.manual_seed(5)
+    algo = PeblDDQN(OBS, 6, _frozen())
+    # Built last: every parameter the two variants share starts identical.
+    frozen_state = algo.q.state_dict()
+    for key, value in shared.q.state_dict().items():
+        assert torch.equal(frozen_state[key], value), key
+    obs = torch.rand(7, *OBS) > 0.5
+    prior_before = algo.q.prior_values(obs).clone()
+    torso_before = algo.q.prior_torso.conv.weight.clone()
+    for seed in range(3):
+        algo.update(make_batch(heads=3, seed=seed))
+    assert torch.equal(algo.q.prior_torso.conv.weight, torso_before)
+    assert torch.equal(algo.q.prior_values(obs), prior_before)
+    assert not torch.equal(algo.q.torso.conv.weight, shared.q.torso.conv.weight)
+
+
+def test_frozen_prior_cache_matches_the_online_priors():
+    from pebl.data import Sampler, Transitions
+
+    g = torch.Generator().manual_seed(6)
+    n = 50
+    data = Transitions(
+        observations=torch.rand(n, *OBS, generator=g) > 0.5,
+        actions=torch.randint(6, (n,), generator=g),
+        rewards=torch.rand(n, generator=g),
+        terminals=torch.rand(n, generator=g) > 0.9,
+        timeouts=torch.zeros(n, dtype=torch.bool),
+        next_observations=torch.rand(n, *OBS, generator=g) > 0.5,
+    )
+    masks = torch.rand(n, 3, generator=g) > 0.2
+    torch.manual_seed(7)
+    cached = PeblDDQN(OBS, 6, _frozen(batch_size=16))
+    online = PeblDDQN(OBS, 6, _frozen(batch_size=16))
+    online.load_state_dict(cached.state_dict())
+    cached.attach_data(data)
+    sampler = Sampler(data, 16, seed=0, masks=masks)
+    for _ in range(4):
+        batch = sampler.sample()
+        prior, _ = cached.cached_priors(batch.index)
+        torch.testing.assert_close(prior, cached.q.prior_values(batch.obs), rtol=1e-5, atol=1e-5)
+        m_cached = cached.update(batch)
+        batch.index = None  # the same batch without the table: priors evaluated online
+        m_online = online.update(batch)
+        torch.testing.assert_close(m_cached["loss"], m_online["loss"], rtol=1e-5, atol=1e-6)
+    for a, b in zip(cached.params, online.params, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_unknown_prior_torso_is_a_clear_error():
+    from pebl.errors import PeblError
+
+    with pytest.raises(PeblError, match="prior_torso.*shared, frozen"):
+        PeblDDQN(OBS, 6, PeblDDQNConfig(heads=2, hidden=(4,), prior_torso="own"))

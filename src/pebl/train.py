@@ -213,6 +213,7 @@ def train(
         step = int(ck["step"])
         history = json.loads(ck["history_json"])
         wall_before = float(ck["wall_time_s"])
+    algo.attach_data(sampler.data)
 
     run_dir.mkdir(parents=True, exist_ok=True)
     csv_log = _CsvLog(run_dir / "metrics.csv", step)

@@ -11,7 +11,7 @@ from pebl.algos.bcq import BCQ, BCQConfig
 from pebl.algos.bcq_discrete import DiscreteBCQ, DiscreteBCQConfig
 from pebl.algos.cql import CQL, CQLConfig
 from pebl.algos.ddqn import DDQN, DDQNConfig
-from pebl.algos.pebl_ddqn import PeblDDQN, PeblDDQNConfig
+from pebl.algos.pebl_ddqn import PeblDDQN, PeblDDQNConfig, PeblDDQNFrozenPriorConfig
 from pebl.algos.pebl_sac import PeblSAC, PeblSACConfig
 from pebl.algos.sac import SAC, SACConfig
 from pebl.errors import PeblError
@@ -19,6 +19,7 @@ from pebl.errors import PeblError
 # name -> (algorithm class, config class, action kind)
 REGISTRY: dict[str, tuple[type[Algorithm], type, str]] = {
     "pebl_ddqn": (PeblDDQN, PeblDDQNConfig, "discrete"),
+    "pebl_ddqn_frozen": (PeblDDQN, PeblDDQNFrozenPriorConfig, "discrete"),  # SPEC §3 variant
     "ddqn": (DDQN, DDQNConfig, "discrete"),
     "bc": (BC, BCConfig, "discrete"),
     "bcq": (DiscreteBCQ, DiscreteBCQConfig, "discrete"),

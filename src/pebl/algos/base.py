@@ -15,7 +15,7 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor, nn
 
-from pebl.data import Batch
+from pebl.data import Batch, Transitions
 from pebl.nets.ensemble import masked_ensemble_loss  # noqa: F401  (re-exported)
 from pebl.speed import SpeedOptions, accelerate
 
@@ -58,6 +58,11 @@ class Algorithm:
         if key not in self._fast:
             self._fast[key] = accelerate(fn, self.speed, self.device)
         return self._fast[key]
+
+    def attach_data(self, data: Transitions) -> None:
+        """Called by the trainer with the data set that every ``batch.index`` points into
+        (after a checkpoint is loaded). Default: nothing; an algorithm may precompute
+        per-transition constants from it."""
 
     def update(self, batch: Batch) -> dict[str, Tensor]:
         raise NotImplementedError

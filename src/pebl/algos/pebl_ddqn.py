@@ -8,12 +8,19 @@ Per gradient step on a batch (s, a, r, d, s', m):
 
 All heads share the one target y (a per-head penalty feeds back on itself: thesis §5.1).
 Acting: argmax_a [ mu(s, a) - C_pi * sigma(s, a) ].
+
+``prior_torso``: "shared" (default, the reference code) lets the priors read the trainable
+torso's features; "frozen" gives them their own frozen torso (SPEC §3's named variant). Then
+the torso cannot reshape its features to flatten the priors, and each prior is a constant of
+the observation: its values on the data set's s and s' are computed once (``attach_data``) and
+gathered per batch, which removes the priors from the update's forward and backward.
 """
 
 from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -26,7 +33,7 @@ from pebl.algos.base import (
     huber,
     masked_ensemble_loss,
 )
-from pebl.data import Batch
+from pebl.data import Batch, Transitions
 from pebl.errors import PeblError
 from pebl.nets.ensemble import ensemble_mean_std
 from pebl.nets.qnets import EnsembleQNetwork
@@ -47,6 +54,15 @@ class PeblDDQNConfig:
     c_pi: float = 1.0  # pessimism of action selection (initial value when auto-tuned)
     auto_c_pi: bool = False  # Lagrangian tuning of C_pi (thesis appendix B.3: slightly worse)
     c_pi_learning_rate: float = 2.5e-4
+    prior_torso: str = "shared"  # or "frozen": the priors' own frozen torso (see above)
+
+
+@dataclass(frozen=True)
+class PeblDDQNFrozenPriorConfig(PeblDDQNConfig):
+    """The registry's ``pebl_ddqn_frozen``: PEBL DDQN whose priors have their own frozen torso
+    (a named algorithm, so grids and result files keep it apart from ``pebl_ddqn``)."""
+
+    prior_torso: str = "frozen"
 
 
 class PeblDDQN(Algorithm):
@@ -71,7 +87,8 @@ class PeblDDQN(Algorithm):
         self.config = cfg = config
         self.device = torch.device(device)
         self.mask_heads, self.mask_prob = cfg.heads, cfg.mask_prob
-        self.q = EnsembleQNetwork(obs_shape, n_actions, cfg.heads, cfg.hidden, cfg.prior_scale)
+        self.q = EnsembleQNetwork(obs_shape, n_actions, cfg.heads, cfg.hidden, cfg.prior_scale,
+                                  prior_torso=cfg.prior_torso)
         self.q.to(self.device)
         self.q_target = copy.deepcopy(self.q).requires_grad_(False)
         self.params = self.q.trainable_parameters()
@@ -80,6 +97,9 @@ class PeblDDQN(Algorithm):
         self.log_c_pi = c_pi.log().requires_grad_(cfg.auto_c_pi)
         self.c_pi_opt = torch.optim.Adam([self.log_c_pi], lr=cfg.c_pi_learning_rate)
         self.updates = torch.zeros((), dtype=torch.long)
+        # Frozen prior torso: beta * p_k on the data set's s and s', [H, N, A] each.
+        self._data: Transitions | None = None
+        self._prior_cache: tuple[Tensor, Tensor] | None = None
         self.checkpointed = {
             "q": self.q, "q_target": self.q_target, "opt": self.opt,
             "log_c_pi": self.log_c_pi, "c_pi_opt": self.c_pi_opt, "updates": self.updates,
@@ -95,10 +115,14 @@ class PeblDDQN(Algorithm):
         return mean - c * std
 
     @torch.no_grad()
-    def next_state_values(self, next_obs: Tensor, c_pi: Tensor) -> Tensor:
-        """Target heads' values ``[H, B]`` at ``a* = argmax_a [mu - C_pi sigma]`` (online net)."""
-        next_action = self.pessimistic(self.q(next_obs), c_pi).argmax(-1)
-        next_q = self.q_target(next_obs)  # [H, B, A]
+    def next_state_values(
+        self, next_obs: Tensor, c_pi: Tensor, prior_next: Tensor | None = None
+    ) -> Tensor:
+        """Target heads' values ``[H, B]`` at ``a* = argmax_a [mu - C_pi sigma]`` (online net).
+        ``prior_next``: the frozen priors' values at s' (the target net's priors are the same
+        constants), when known."""
+        next_action = self.pessimistic(self.q(next_obs, prior_next), c_pi).argmax(-1)
+        next_q = self.q_target(next_obs, prior_next)  # [H, B, A]
         idx = next_action.view(1, -1, 1).expand(next_q.shape[0], -1, 1)
         return next_q.gather(2, idx).squeeze(2)
 
@@ -112,14 +136,43 @@ class PeblDDQN(Algorithm):
         next_q = self.next_state_values(batch.next_obs, self.c_pi)
         return self.target_from(batch.reward, batch.terminal, next_q)
 
-    def forward_terms(self, obs: Tensor, next_obs: Tensor, c_pi: Tensor) -> tuple[Tensor, Tensor]:
+    def forward_terms(
+        self, obs: Tensor, next_obs: Tensor, c_pi: Tensor,
+        prior: Tensor | None = None, prior_next: Tensor | None = None,
+    ) -> tuple[Tensor, Tensor]:
         """Every network evaluation of one step (compilable): Q(s, .) ``[H, B, A]`` with its
         graph, and the target heads' values at s' ``[H, B]`` without."""
-        return self.q(obs), self.next_state_values(next_obs, c_pi)
+        return self.q(obs, prior), self.next_state_values(next_obs, c_pi, prior_next)
+
+    def attach_data(self, data: Transitions) -> None:
+        self._data, self._prior_cache = data, None
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        self._prior_cache = None  # the priors may have changed: recompute from the data
+
+    @torch.no_grad()
+    def cached_priors(self, index: Tensor | None) -> tuple[Tensor | None, Tensor | None]:
+        """The frozen priors' values at the batch's s and s' ``[H, B, A]``, gathered from a
+        table computed once per data set (float32, chunks of 4096 states); ``(None, None)``
+        where they are not cacheable (shared torso, no data attached, hand-made batch)."""
+        if self.q.prior_torso is None or self._data is None or index is None:
+            return None, None
+        if self._prior_cache is None:
+            def table(observations: Tensor) -> Tensor:
+                chunks = [self.q.prior_values(o) for o in observations.split(4096)]
+                return torch.cat(chunks, dim=1)
+            self._prior_cache = (table(self._data.observations),
+                                 table(self._data.next_observations))
+        prior_obs, prior_next = self._prior_cache
+        return prior_obs[:, index], prior_next[:, index]
 
     def update(self, batch: Batch) -> dict[str, Tensor]:
         cfg = self.config
-        q_all, next_q = self.fast(self.forward_terms)(batch.obs, batch.next_obs, self.c_pi)
+        prior, prior_next = self.cached_priors(batch.index)
+        q_all, next_q = self.fast(self.forward_terms)(
+            batch.obs, batch.next_obs, self.c_pi, prior, prior_next
+        )
         y = self.target_from(batch.reward, batch.terminal, next_q)
         idx = batch.action.view(1, -1, 1).expand(q_all.shape[0], -1, 1)
         q_data = q_all.gather(2, idx).squeeze(2)  # [H, B]

@@ -39,7 +39,8 @@ REQUIRED_KEYS = (
 
 @dataclass(eq=False)
 class Batch:
-    """One mini-batch. ``mask`` is the bootstrap mask ``bool [B, H]``, or None without masks."""
+    """One mini-batch. ``mask`` is the bootstrap mask ``bool [B, H]``, or None without masks;
+    ``index`` the transitions' rows in the sampled data set (None for a hand-made batch)."""
 
     obs: Tensor
     action: Tensor
@@ -47,6 +48,7 @@ class Batch:
     terminal: Tensor
     next_obs: Tensor
     mask: Tensor | None = None
+    index: Tensor | None = None
 
     def __len__(self) -> int:
         return self.obs.shape[0]
@@ -404,6 +406,7 @@ class Sampler:
             terminal=self._terminal[idx],
             next_obs=d.next_observations[idx],
             mask=None if self.masks is None else self.masks[idx],
+            index=idx,
         )
 
     def state_dict(self) -> dict[str, Any]:

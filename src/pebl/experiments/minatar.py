@@ -29,6 +29,8 @@ from pebl.experiments.grid import (
 from pebl.experiments.stats import bootstrap_ci
 
 ALGOS = ("bc", "ddqn", "bcq", "pebl_ddqn")
+# Named variants a grid may add with --algos (plotted when their results exist).
+VARIANTS = ("pebl_ddqn_frozen",)
 GAMES = ("breakout", "space_invaders")
 THESIS_EPSILONS = (0.0, 0.05, 0.1, 0.2, 0.33, 0.5, 0.66, 0.8, 1.0)
 
@@ -92,7 +94,8 @@ def run_grid(args: argparse.Namespace, prof: Profile) -> None:
     episodes = args.episodes or prof.episodes
     for algo in args.algos:
         if algo not in REGISTRY or REGISTRY[algo][2] != "discrete":
-            raise PeblError(f"unknown algorithm {algo!r}; choose from {', '.join(ALGOS)}")
+            raise PeblError(f"unknown algorithm {algo!r}; "
+                            f"choose from {', '.join(ALGOS + VARIANTS)}")
     for game in args.games:
         if game not in ALL_GAMES:
             raise PeblError(f"unknown game {game!r}; choose from {', '.join(ALL_GAMES)}")
@@ -203,7 +206,8 @@ def _figures(summary: list[dict], results: Path) -> None:
     from pebl.io import atomic_path
 
     games = sorted({e["game"] for e in summary})
-    colours = {"bc": "tab:green", "ddqn": "tab:red", "bcq": "tab:orange", "pebl_ddqn": "tab:blue"}
+    colours = {"bc": "tab:green", "ddqn": "tab:red", "bcq": "tab:orange", "pebl_ddqn": "tab:blue",
+               "pebl_ddqn_frozen": "tab:purple"}
 
     def series(game, algo, key):
         pts = sorted((e["epsilon"], e[key], *e[f"{key}_ci95"]) for e in summary
@@ -219,6 +223,8 @@ def _figures(summary: list[dict], results: Path) -> None:
              colours["pebl_ddqn"]),
             ("pebl_ddqn", "overestimation_lower", "PEBL DDQN (lower bound)", "--", "s",
              "tab:cyan"),
+            ("pebl_ddqn_frozen", "overestimation_mean", "PEBL DDQN, frozen prior torso (mean)",
+             "-", "^", colours["pebl_ddqn_frozen"]),
         ]:
             s = series(game, algo, key)
             if s:
@@ -236,7 +242,7 @@ def _figures(summary: list[dict], results: Path) -> None:
     # Figure 7.3: return vs epsilon
     fig, axes = plt.subplots(1, len(games), figsize=(5 * len(games), 3.6), squeeze=False)
     for ax, game in zip(axes[0], games, strict=True):
-        for algo in ALGOS:
+        for algo in ALGOS + VARIANTS:
             s = series(game, algo, "return_mean")
             if s:
                 ax.plot(s[0], s[1], marker="o", color=colours[algo], label=algo)
@@ -277,7 +283,8 @@ def _value_curves(rows: list[dict], results: Path) -> None:
         return
     games = sorted({g for g, _ in curves})
     epsilons = sorted({e for _, e in curves})
-    colours = {"ddqn": "tab:red", "bcq": "tab:orange", "pebl_ddqn": "tab:blue"}
+    colours = {"ddqn": "tab:red", "bcq": "tab:orange", "pebl_ddqn": "tab:blue",
+               "pebl_ddqn_frozen": "tab:purple"}
     fig, axes = plt.subplots(len(games), len(epsilons), squeeze=False,
                              figsize=(3.2 * len(epsilons), 2.8 * len(games)))
     for i, game in enumerate(games):

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import torch
 from torch import Tensor, nn
 
+from pebl.errors import PeblError
 from pebl.nets.ensemble import RandomizedPriorEnsemble
 from pebl.nets.torso import MinAtarTorso
 from pebl.speed import in_float32
@@ -44,10 +46,15 @@ class QNetwork(nn.Module):
 
 
 class EnsembleQNetwork(nn.Module):
-    """Shared trainable torso + H heads with randomized priors: ``-> [H, B, |A|]``.
+    """Trainable torso + H heads with randomized priors: ``-> [H, B, |A|]``.
 
-    As in the reference code the frozen priors read the same (trainable) torso features.
+    ``prior_torso="shared"`` (the reference code): the frozen priors read the same trainable
+    torso features as the heads. ``"frozen"`` (SPEC §3's named variant): the priors read the
+    observation through their own frozen torso, so a prior's output is a fixed function of the
+    observation: no gradient flows through it, and on data-set states it can be computed once.
     """
+
+    PRIOR_TORSOS = ("shared", "frozen")
 
     def __init__(
         self,
@@ -56,15 +63,33 @@ class EnsembleQNetwork(nn.Module):
         heads: int,
         hidden: Sequence[int],
         prior_scale: float,
+        prior_torso: str = "shared",
     ) -> None:
         super().__init__()
+        if prior_torso not in self.PRIOR_TORSOS:
+            raise PeblError(f"prior_torso: unknown value {prior_torso!r}; "
+                            f"choose from {', '.join(self.PRIOR_TORSOS)}")
         self.torso = MinAtarTorso(obs_shape)
         self.heads = RandomizedPriorEnsemble(
             heads, self.torso.out_features, hidden, n_actions, beta=prior_scale
         )
+        self.prior_torso = None
+        if prior_torso == "frozen":  # built last: the shared variant's initialisation is unchanged
+            self.prior_torso = MinAtarTorso(obs_shape).requires_grad_(False)
 
     def trainable_parameters(self) -> list[nn.Parameter]:
         return list(self.torso.parameters()) + self.heads.trainable_parameters()
 
-    def forward(self, obs: Tensor) -> Tensor:
-        return self.heads(self.torso(obs))
+    @torch.no_grad()
+    def prior_values(self, obs: Tensor) -> Tensor:
+        """``beta * p_k(obs)`` ``[H, B, |A|]``; only for the frozen prior torso."""
+        assert self.prior_torso is not None, "prior_values needs prior_torso='frozen'"
+        return self.heads.beta * self.heads.prior(self.prior_torso(obs))
+
+    def forward(self, obs: Tensor, prior: Tensor | None = None) -> Tensor:
+        """``prior``: the frozen torso's ``prior_values(obs)``, when already known."""
+        if self.prior_torso is None:
+            return self.heads(self.torso(obs))
+        if prior is None:
+            prior = self.prior_values(obs)
+        return self.heads.trainable(self.torso(obs)) + prior
