@@ -61,6 +61,8 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("train", "train an algorithm offline on a data set (resumes if rerun)",
      "pebl.commands:train"),
     ("evaluate", "evaluate a trained policy", "pebl.commands:evaluate"),
+    ("ensemble-stats", "a trained ensemble's spread on a data set: data vs policy (vs other) "
+     "actions", "pebl.commands:ensemble_stats"),
     ("train-expert", "train an online DQN expert for a MinAtar game (resumable)",
      "pebl.commands:train_expert"),
     ("experiment", "run a thesis experiment grid (minatar, maze2d) and aggregate it",

@@ -222,6 +222,32 @@ def evaluate_main(args: argparse.Namespace) -> int:
     return 0
 
 
+def ensemble_stats_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("policy", help="policy.pt (or checkpoint.pt) of an ensemble algorithm")
+    p.add_argument("--dataset", required=True,
+                   help="pebl HDF5 file, d4rl:<file.hdf5> or minari:<dataset id>")
+    p.add_argument("--states", type=_positive_int, default=4096,
+                   help="transitions drawn (uniformly, seeded) from the data set")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu")
+
+
+def ensemble_stats_main(args: argparse.Namespace) -> int:
+    from pebl.data.loaders import load_dataset
+    from pebl.diagnostics import ensemble_stats
+    from pebl.envs import env_spaces
+    from pebl.train import load_policy
+
+    algo, identity = load_policy(args.policy, args.device)
+    data = load_dataset(args.dataset).to(args.device)
+    _, n_actions = env_spaces(identity["env"])
+    discrete = not data.actions.is_floating_point()
+    stats = ensemble_stats(algo, data, n_actions if discrete else None, args.states, args.seed)
+    print(json.dumps({"algo": identity["algo"], "env": identity["env"],
+                      "dataset": str(args.dataset), **stats}))
+    return 0
+
+
 # --------------------------------------------------------------------------- train-expert
 def train_expert_arguments(p: argparse.ArgumentParser) -> None:
     from pebl.envs.minatar import GAMES

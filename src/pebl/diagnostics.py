@@ -1,0 +1,69 @@
+"""What a trained agent's value ensemble knows about a data set: its spread on the data's own
+actions against the actions it would take, and (discrete) against every other action.
+
+PEBL's pessimism is only as strong as this spread: ``mu - C_pi * sigma`` differs from the mean
+where sigma is large, so ``sigma_other_actions`` ≫ ``sigma_data_actions`` is what lets the lower
+bound steer a policy back toward the data. ``pebl ensemble-stats`` prints it as JSON.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from pebl.data import Transitions
+from pebl.errors import PeblError
+
+
+def _mean(t: Tensor) -> float:
+    return float(t.float().mean())
+
+
+@torch.no_grad()
+def ensemble_stats(algo: Any, data: Transitions, n_actions: int | None = None,
+                   states: int = 4096, seed: int = 0,
+                   chunk: int = 1024) -> dict[str, float | int]:
+    """Ensemble statistics over ``states`` transitions drawn uniformly (seeded) from ``data``;
+    ``n_actions``: the size of a discrete action set (None for continuous actions).
+
+    Keys: ``sigma_data_actions`` / ``mean_data_actions`` (at the data's action),
+    ``sigma_policy_actions`` / ``mean_policy_actions`` (at the agent's greedy action), and for
+    discrete actions ``sigma_other_actions`` / ``mean_other_actions`` (every action but the
+    data's, averaged) and ``policy_matches_data`` (fraction of states where they agree).
+    """
+    probe = algo.value(data.observations[:1], data.actions[:1])
+    if probe is None or probe.std is None:
+        raise PeblError(f"{getattr(algo, 'name', 'this algorithm')}: has no value ensemble "
+                        "(ensemble-stats needs pebl_ddqn, pebl_ddqn_frozen or pebl_sac)")
+    g = torch.Generator().manual_seed(seed)
+    index = torch.randint(len(data), (min(states, len(data)),), generator=g)
+    discrete = not data.actions.is_floating_point()
+    if discrete and not n_actions:
+        raise PeblError("ensemble-stats: discrete actions need the action-set size")
+    sums: dict[str, list[Tensor]] = {}
+
+    def add(key: str, value: Tensor) -> None:
+        sums.setdefault(key, []).append(value.reshape(-1))
+
+    for rows in index.split(chunk):
+        obs, action = data.observations[rows], data.actions[rows]
+        at_data = algo.value(obs, action)
+        policy = algo.act(obs, deterministic=True)
+        at_policy = algo.value(obs, policy)
+        add("sigma_data_actions", at_data.std)
+        add("mean_data_actions", at_data.mean)
+        add("sigma_policy_actions", at_policy.std)
+        add("mean_policy_actions", at_policy.mean)
+        if discrete:
+            for a in range(n_actions):
+                other = action != a
+                est = algo.value(obs[other], torch.full((int(other.sum()),), a,
+                                                        dtype=action.dtype))
+                add("sigma_other_actions", est.std)
+                add("mean_other_actions", est.mean)
+            add("policy_matches_data", (policy == action).float())
+    out: dict[str, float | int] = {"states": len(index)}
+    out.update({key: _mean(torch.cat(values)) for key, values in sums.items()})
+    return out
