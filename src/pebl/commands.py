@@ -241,8 +241,7 @@ def ensemble_stats_main(args: argparse.Namespace) -> int:
     algo, identity = load_policy(args.policy, args.device)
     data = load_dataset(args.dataset).to(args.device)
     _, n_actions = env_spaces(identity["env"])
-    discrete = not data.actions.is_floating_point()
-    stats = ensemble_stats(algo, data, n_actions if discrete else None, args.states, args.seed)
+    stats = ensemble_stats(algo, data, n_actions, args.states, args.seed)
     print(json.dumps({"algo": identity["algo"], "env": identity["env"],
                       "dataset": str(args.dataset), **stats}))
     return 0

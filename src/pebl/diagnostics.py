@@ -26,7 +26,7 @@ def ensemble_stats(algo: Any, data: Transitions, n_actions: int | None = None,
                    states: int = 4096, seed: int = 0,
                    chunk: int = 1024) -> dict[str, float | int]:
     """Ensemble statistics over ``states`` transitions drawn uniformly (seeded) from ``data``;
-    ``n_actions``: the size of a discrete action set (None for continuous actions).
+    ``n_actions``: the size of a discrete action set (unused for continuous actions).
 
     Keys: ``sigma_data_actions`` / ``mean_data_actions`` (at the data's action),
     ``sigma_policy_actions`` / ``mean_policy_actions`` (at the agent's greedy action), and for

@@ -11,9 +11,9 @@ Acting: argmax_a [ mu(s, a) - C_pi * sigma(s, a) ].
 
 ``prior_torso``: "shared" (default, the reference code) lets the priors read the trainable
 torso's features; "frozen" gives them their own frozen torso (SPEC §3's named variant). Then
-the torso cannot reshape its features to flatten the priors, and each prior is a constant of
-the observation: its values on the data set's s and s' are computed once (``attach_data``) and
-gathered per batch, which removes the priors from the update's forward and backward.
+each prior is a constant of the observation: its values on the data set's s and s' are
+computed once (``attach_data``) and gathered per batch, which removes the priors from the
+update's forward and backward.
 """
 
 from __future__ import annotations

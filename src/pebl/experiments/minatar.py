@@ -31,6 +31,8 @@ from pebl.experiments.stats import bootstrap_ci
 ALGOS = ("bc", "ddqn", "bcq", "pebl_ddqn")
 # Named variants a grid may add with --algos (plotted when their results exist).
 VARIANTS = ("pebl_ddqn_frozen",)
+COLOURS = {"bc": "tab:green", "ddqn": "tab:red", "bcq": "tab:orange", "pebl_ddqn": "tab:blue",
+           "pebl_ddqn_frozen": "tab:purple"}
 GAMES = ("breakout", "space_invaders")
 THESIS_EPSILONS = (0.0, 0.05, 0.1, 0.2, 0.33, 0.5, 0.66, 0.8, 1.0)
 
@@ -206,8 +208,7 @@ def _figures(summary: list[dict], results: Path) -> None:
     from pebl.io import atomic_path
 
     games = sorted({e["game"] for e in summary})
-    colours = {"bc": "tab:green", "ddqn": "tab:red", "bcq": "tab:orange", "pebl_ddqn": "tab:blue",
-               "pebl_ddqn_frozen": "tab:purple"}
+    colours = COLOURS
 
     def series(game, algo, key):
         pts = sorted((e["epsilon"], e[key], *e[f"{key}_ci95"]) for e in summary
@@ -283,8 +284,6 @@ def _value_curves(rows: list[dict], results: Path) -> None:
         return
     games = sorted({g for g, _ in curves})
     epsilons = sorted({e for _, e in curves})
-    colours = {"ddqn": "tab:red", "bcq": "tab:orange", "pebl_ddqn": "tab:blue",
-               "pebl_ddqn_frozen": "tab:purple"}
     fig, axes = plt.subplots(len(games), len(epsilons), squeeze=False,
                              figsize=(3.2 * len(epsilons), 2.8 * len(games)))
     for i, game in enumerate(games):
@@ -292,7 +291,7 @@ def _value_curves(rows: list[dict], results: Path) -> None:
             ax = axes[i][j]
             labelled: set[str] = set()
             for algo, _seed, steps, q in sorted(curves.get((game, eps), [])):
-                ax.plot(steps, q, color=colours.get(algo, "k"), lw=1,
+                ax.plot(steps, q, color=COLOURS.get(algo, "k"), lw=1,
                         label=None if algo in labelled else algo)  # one legend entry per algo
                 labelled.add(algo)
             ax.set(title=f"{game}, ε = {eps:g}", xlabel="gradient step")
