@@ -74,3 +74,36 @@ def test_a_copied_algorithm_does_not_share_the_original_wrappers():
     a = [p.detach() for p in fast.critic.parameters()]
     b = [p.detach() for p in twin.critic.parameters()]
     assert any(not torch.equal(x, y) for x, y in zip(a, b, strict=True))
+
+
+def _baseline_pair(name: str, option: SpeedOptions):
+    _, cfg_cls, _ = algos.lookup(name)
+    sizes = ({"hidden": (32, 32), "actor_hidden": (32, 32), "vae_hidden": (32, 32)}
+             if name == "bcq_vae" else {"hidden": (32, 32), "actor_hidden": (32,)})
+    torch.manual_seed(0)
+    ref = algos.build(name, (4,), 2, cfg_cls(**sizes))
+    fast = copy.deepcopy(ref)
+    fast.set_speed(option)
+    return ref, fast
+
+
+@pytest.mark.parametrize("name", ["bcq_vae", "cql", "sac"])
+def test_baselines_run_bf16_close_to_float32(name):
+    ref, fast = _baseline_pair(name, SpeedOptions(precision="bf16"))
+    batch = _sac_batch()
+    m_ref, m_fast = ref.update(batch), fast.update(batch)
+    assert fast._fast  # the update went through the accelerated wrappers
+    rel = relative_difference(last_gradients(fast), last_gradients(ref))
+    assert 0 < rel < 0.05
+    assert abs(float(m_fast["critic_loss"]) / float(m_ref["critic_loss"]) - 1) < 0.05
+    assert all(p.dtype == torch.float32 for m in fast.modules() for p in m.parameters())
+
+
+@pytest.mark.parametrize("name", ["bcq_vae", "cql"])
+def test_compiled_baseline_update_matches_eager(name):
+    ref, fast = _baseline_pair(name, SpeedOptions(compile=True))
+    batch = _sac_batch()
+    for _ in range(2):
+        m_ref, m_fast = ref.update(batch), fast.update(batch)
+    assert relative_difference(last_gradients(fast), last_gradients(ref)) < 1e-4
+    assert abs(float(m_fast["critic_loss"]) - float(m_ref["critic_loss"])) < 1e-4

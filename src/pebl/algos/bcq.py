@@ -117,35 +117,59 @@ class BCQ(Algorithm):
 
     @torch.no_grad()
     def td_target(self, reward: Tensor, terminal: Tensor, next_obs: Tensor) -> Tensor:
+        n, b = self.config.target_samples, next_obs.shape[0]
+        noise = self.rng.normal(b * n, self.vae.latent_dim)
+        best = self.fast(self.best_target_value)(next_obs, noise)
+        return reward + self.config.gamma * (1.0 - terminal) * best
+
+    # --- the network evaluations of a step (no random draws, no optimizer: compilable) ---------
+    # Each runs under the speed options (``pebl.speed``); the three steps stay separate because
+    # each network's step changes what the next one sees (the actor's critic is the new one).
+
+    def vae_terms(self, obs: Tensor, action: Tensor, noise: Tensor) -> tuple[Tensor, ...]:
+        return self.vae(obs, action, noise)
+
+    @torch.no_grad()
+    def best_target_value(self, next_obs: Tensor, noise: Tensor) -> Tensor:
+        """``max_i Q~_i`` over the ``n`` perturbed generated actions at each s' ``[B]``."""
         cfg = self.config
         n = cfg.target_samples
         s = next_obs.repeat_interleave(n, 0)  # [B * n, obs]: n copies of each state in a row
-        g = self.vae.sample(s, self.rng.normal(s.shape[0], self.vae.latent_dim))
-        q = self.critic_target(s, self.actor_target(s, g))[:, 0]  # [2, B * n]
-        soft = cfg.lmbda * q.min(0).values + (1.0 - cfg.lmbda) * q.max(0).values
-        best = soft.view(-1, n).max(1).values
-        return reward + cfg.gamma * (1.0 - terminal) * best
+        q = self.critic_target(s, self.actor_target(s, self.vae.sample(s, noise)))[:, 0]
+        soft = cfg.lmbda * q.min(0).values + (1.0 - cfg.lmbda) * q.max(0).values  # [B * n]
+        return soft.view(-1, n).max(1).values
+
+    def critic_values(self, obs: Tensor, action: Tensor) -> Tensor:
+        return self.critic(obs, action)[:, 0]  # [2, B]
+
+    def actor_terms(self, obs: Tensor, noise: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Generated actions g (no graph), their perturbations and ``Q^1`` at them (graph to
+        the actor only)."""
+        with torch.no_grad():
+            g = self.vae.sample(obs, noise)
+        perturbed = self.actor(obs, g)
+        return g, perturbed, self.critic(obs, perturbed, detach_weights=True)[0, 0]
 
     def update(self, batch: Batch) -> dict[str, Tensor]:
         cfg = self.config
         obs, next_obs, action = flat_obs(batch.obs), flat_obs(batch.next_obs), batch.action
         b = obs.shape[0]
         # 1. generative model of the data's actions
-        recon, mu_z, std_z = self.vae(obs, action, self.rng.normal(b, self.vae.latent_dim))
+        recon, mu_z, std_z = self.fast(self.vae_terms)(
+            obs, action, self.rng.normal(b, self.vae.latent_dim)
+        )
         recon_loss = F.mse_loss(recon, action)
         kl = -0.5 * (1.0 + torch.log(std_z.pow(2)) - mu_z.pow(2) - std_z.pow(2)).mean()
         vae_loss = recon_loss + cfg.kl_weight * kl
         optimize(self.vae_opt, vae_loss, self.vae_params, cfg.grad_clip)
         # 2. critics
         y = self.td_target(batch.reward, batch.terminal, next_obs)
-        q_data = self.critic(obs, action)[:, 0]  # [2, B]
+        q_data = self.fast(self.critic_values)(obs, action)
         critic_loss = (q_data - y).pow(2).mean(-1).sum()
         critic_norm = optimize(self.critic_opt, critic_loss, self.critic_params, cfg.grad_clip)
-        # 3. perturbation actor by the deterministic policy gradient through Q^1
-        with torch.no_grad():
-            g = self.vae.sample(obs, self.rng.normal(b, self.vae.latent_dim))
-        perturbed = self.actor(obs, g)
-        actor_loss = -self.critic(obs, perturbed)[0, 0].mean()
+        # 3. perturbation actor by the deterministic policy gradient through Q^1 (G fixed here)
+        g, perturbed, q1 = self.fast(self.actor_terms)(obs, self.rng.normal(b, self.vae.latent_dim))
+        actor_loss = -q1.mean()
         actor_norm = optimize(self.actor_opt, actor_loss, self.actor_params, cfg.grad_clip)
         # 4. targets
         polyak_update(self.critic_target.trainable_parameters(), self.critic_params, cfg.tau)

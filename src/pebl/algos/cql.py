@@ -17,9 +17,12 @@ on ``-alpha' (w R_j - tau)`` so that ``w R_j`` is held near the target gap tau (
 code: the fixed weight w multiplies R inside; CORL moves it outside, which scales tau by w).
 The estimate omits log N (as both codes do): a constant shift, it matters only for tau.
 
-Per step: alpha, then the actor (SAC's loss; during the first ``bc_steps`` it is
-``alpha log pi(a~|s) - log pi(a|s)``, behaviour cloning), then alpha' (if learnt, using the
-critics before their step), then the critics, then Polyak. The target has no entropy term
+Per step, every network is evaluated once with the weights before the step (one compilable
+pass, ``cql_terms``); then alpha steps, then alpha' (if learnt), then one backward of the
+actor's loss (SAC's; during the first ``bc_steps`` it is ``alpha log pi(a~|s) - log pi(a|s)``,
+behaviour cloning) and the critics' loss, each reaching only its own network, and both step;
+then Polyak. This equals stepping the actor first and the critics after: neither loss depends
+on the other network's new weights. The target has no entropy term
 by default (the authors' "deterministic backup").
 
 Defaults and their sources — the authors' README for the Gym-MuJoCo tasks
@@ -43,7 +46,13 @@ from torch import Tensor
 
 from pebl.algos.sac import SAC, SACConfig
 from pebl.data import Batch
-from pebl.nets.policies import LogScalar, flat_obs, optimize, policy_samples, polyak_update
+from pebl.nets.policies import (
+    LogScalar,
+    flat_obs,
+    optimize,
+    policy_samples_from_noise,
+    polyak_update,
+)
 
 
 @dataclass(frozen=True)
@@ -95,36 +104,55 @@ class CQL(SAC):
             "updates": self.updates,
         })
 
+    def cql_terms(
+        self, obs: Tensor, action: Tensor, next_obs: Tensor, noise: Tensor, uniform: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        """Every network evaluation of one step (no random draws, no optimizer: compilable).
+
+        Returns log pi at the ``1 + N`` samples at s ``[B, 1+N]`` (graph to the actor) and at
+        s' (none), ``min_j Q^j(s, a~_0)`` ``[B]`` (graph to the actor only), the targets'
+        ``min_j Q'^j(s', a'_0)`` ``[B]`` (none), and ``Q^j(s, .)`` at the data action then the
+        3N proposals ``[2, B, 1 + 3N]`` (graph to the critics).
+        """
+        acts, log_pis, next_acts, next_log_pis = policy_samples_from_noise(
+            self.actor, noise, obs, next_obs
+        )  # sample 0 per state drives the actor / target; samples 1..N are CQL proposals
+        q_pi = self.critic(obs, acts[:, 0], detach_weights=True).min(0).values[0]
+        with torch.no_grad():
+            q_next = self.critic_target(next_obs, next_acts[:, 0]).min(0).values[0]
+        candidates = torch.cat(
+            [action.unsqueeze(1), uniform, next_acts[:, 1:], acts[:, 1:].detach()], 1
+        )  # [B, 1 + 3N, A]: the data action first
+        # One critic pass over every (s, candidate) pair.
+        q = self.critic(obs.unsqueeze(1).expand(-1, candidates.shape[1], -1), candidates)[:, 0]
+        return log_pis, next_log_pis, q_pi, q_next, q
+
     def update(self, batch: Batch) -> dict[str, Tensor]:
         cfg = self.config
         obs, next_obs = flat_obs(batch.obs), flat_obs(batch.next_obs)
         b, n, a_dim = obs.shape[0], cfg.cql_samples, self.act_dim
-        # Sample 0 per state drives the actor / target; samples 1..N are CQL proposals.
-        acts, log_pis, next_acts, next_log_pis = policy_samples(
-            self.actor, self.rng, obs, next_obs, extra=n
+        noise = self.rng.normal(2 * b, 1 + n, a_dim)
+        uniform = self.rng.uniform(b, n, a_dim)
+        log_pis, next_log_pis, q_pi, q_next, q = self.fast(self.cql_terms)(
+            obs, batch.action, next_obs, noise, uniform
         )
-        pi, log_pi = acts[:, 0], log_pis[:, 0]
+        log_pi = log_pis[:, 0]
         metrics: dict[str, Tensor] = {}
         alpha = self.temperature_step(log_pi, metrics)
 
         if int(self.updates) < cfg.bc_steps:
             actor_loss = (alpha * log_pi - self.actor.log_prob(obs, batch.action)).mean()
         else:
-            actor_loss = (alpha * log_pi - self.critic(obs, pi).min(0).values[0]).mean()
-        actor_norm = optimize(self.actor_opt, actor_loss, self.actor_params, cfg.grad_clip)
+            actor_loss = (alpha * log_pi - q_pi).mean()
 
-        y = self.td_target(batch.reward, batch.terminal, next_obs, next_acts[:, 0],
-                           next_log_pis[:, 0])
-        uniform = self.rng.uniform(b, n, a_dim)
-        candidates = torch.cat(
-            [batch.action.unsqueeze(1), uniform, next_acts[:, 1:], acts[:, 1:].detach()], 1
-        )  # [B, 1 + 3N, A]: the data action first
+        with torch.no_grad():  # SAC's target (td_target), from the values computed above
+            if cfg.backup_entropy:
+                q_next = q_next - alpha * next_log_pis[:, 0]
+            y = batch.reward + cfg.gamma * (1.0 - batch.terminal) * q_next
         log_density = torch.cat([
             torch.full((b, n), -a_dim * math.log(2.0), device=obs.device),
             next_log_pis[:, 1:], log_pis[:, 1:].detach(),
         ], 1)  # [B, 3N]
-        # One critic pass over every (s, candidate) pair: [2, B, 1 + 3N].
-        q = self.critic(obs.unsqueeze(1).expand(-1, candidates.shape[1], -1), candidates)[:, 0]
         q_data = q[..., 0]
         gap = cql_gap(q[..., 1:], log_density, q_data, cfg.cql_temperature)  # R_j: [2]
         penalty = cfg.cql_weight * gap
@@ -139,7 +167,9 @@ class CQL(SAC):
             metrics["alpha_prime_loss"] = alpha_prime_loss.detach()
         td = self.td_losses(q_data, y)  # [2]
         critic_loss = (td + penalty).sum()
-        critic_norm = optimize(self.critic_opt, critic_loss, self.critic_params, cfg.grad_clip)
+        # One backward for both (each loss reaches only its own network's weights): a compiled
+        # forward can be backpropagated once.
+        actor_norm, critic_norm = self.step_actor_and_critic(actor_loss, critic_loss)
         polyak_update(self.critic_target.trainable_parameters(), self.critic_params, cfg.tau)
         self.updates += 1
 
