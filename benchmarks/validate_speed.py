@@ -42,13 +42,15 @@ OPTIONS = {
     "bf16": (SpeedOptions(precision="bf16"), 0.02, 0.05),
     "compile+bf16": (SpeedOptions(compile=True, precision="bf16"), 0.02, 0.05),
 }
-CASES = [("pebl_ddqn", "breakout", 10), ("pebl_sac", "maze2d", 15), ("pebl_sac", "halfcheetah", 15)]
+# (algorithm, shapes, heads; 0: a baseline without heads, at its own default sizes)
+CASES = [("pebl_ddqn", "breakout", 10), ("pebl_sac", "maze2d", 15), ("pebl_sac", "halfcheetah", 15),
+         ("sac", "maze2d", 0), ("cql", "maze2d", 0), ("bcq_vae", "maze2d", 0)]
 
 
 def agreement(name: str, shape: str, heads: int, option: SpeedOptions, updates: int = 5) -> dict:
     _, config_cls, _ = algos.lookup(name)
     torch.manual_seed(0)
-    ref = algos.build(name, *SHAPES[shape], config_cls(heads=heads))
+    ref = algos.build(name, *SHAPES[shape], config_cls(heads=heads) if heads else config_cls())
     opt = copy.deepcopy(ref)
     opt.set_speed(option)
     batches = [make_batch(shape, heads, "cpu") for _ in range(updates)]
@@ -68,7 +70,10 @@ def agreement(name: str, shape: str, heads: int, option: SpeedOptions, updates: 
 
 def run_agree(args: argparse.Namespace) -> dict:
     rows, ok = [], True
+    only = args.only.split(",") if args.only else None
     for name, shape, heads in CASES:
+        if only and name not in only:
+            continue
         for label, (option, grad_tol, loss_tol) in OPTIONS.items():
             r = agreement(name, shape, heads, option)
             passed = r["grad_rel_diff_first"] <= grad_tol and r["loss_rel_diff_first"] <= loss_tol
@@ -130,6 +135,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("part", choices=["agree", "train"])
     p.add_argument("--json", default=None)
+    p.add_argument("--only", default=None, help="agree: comma-separated algorithm names")
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--dataset", default="data/minatar/breakout_eps0.5_seed0_n50000.hdf5")

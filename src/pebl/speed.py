@@ -61,17 +61,23 @@ def _to_float32(out: Any) -> Any:
 
 
 def accelerate(fn: Callable[..., Any], options: SpeedOptions, device: torch.device) -> Callable:
-    """``fn`` under ``options``: autocast inside (outputs back in float32), then compiled."""
+    """``fn`` under ``options``: compiled, run inside autocast (outputs back in float32).
+
+    ``fn`` itself is compiled (not a wrapper around it): dynamo caches compiled code per code
+    object, so each of an algorithm's functions keeps its own cache (a shared wrapper's cache
+    holds 8 entries, and the ninth function would silently run eager). The autocast state
+    around the call is part of what dynamo traces and guards on."""
     if options.precision == "float32" and not options.compile:
         return fn
     bf16 = options.precision == "bf16"
+    inner = torch.compile(fn, dynamic=False) if options.compile else fn
 
     def run(*args: Any) -> Any:
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
-            out = fn(*args)
+            out = inner(*args)
         return _to_float32(out)
 
-    return torch.compile(run, dynamic=False) if options.compile else run
+    return run
 
 
 # --------------------------------------------------------------------------- validation helpers
