@@ -37,7 +37,7 @@ OPTIONS = {
 
 BATCH = 256
 # The algorithms whose updates run their network maths through ``Algorithm.fast`` (all speed
-# options apply); the others (DDQN, discrete BCQ, BC) take float32 and compile only.
+# options apply); the others (DDQN, discrete BCQ, BC) ignore the options: float32 rows only.
 ACCELERATED = ("pebl_ddqn", "pebl_sac", "sac", "cql", "bcq_vae")
 # (label, observation shape, action size): Breakout has 4 channels and the full action set of 6;
 # maze2d observes (x, y, vx, vy) and acts in 2-D; halfcheetah observes 17 and acts in 6-D.
@@ -107,7 +107,7 @@ def main() -> None:
     parser.add_argument("--json", default=None, help="also write the rows to this file")
     parser.add_argument("--only", default=None, help="comma-separated algorithm names")
     parser.add_argument("--options", default=",".join(OPTIONS),
-                        help="speed options (DDQN, discrete BCQ, BC: float32, compile only)")
+                        help="speed options (DDQN, discrete BCQ, BC: float32 only)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -120,8 +120,7 @@ def main() -> None:
                            ("pebl_sac", "maze2d", {"heads": 15}),
                            ("pebl_sac", "halfcheetah", {"heads": 15}), ("sac", "maze2d", {}),
                            ("cql", "maze2d", {}), ("bcq_vae", "maze2d", {})]:
-        opts = options if name in ACCELERATED else [x for x in options
-                                                    if x in ("float32", "compile")]
+        opts = options if name in ACCELERATED else [x for x in options if x == "float32"]
         cases += [(name, shape, o, opt) for opt in opts]
     if args.only:
         cases = [c for c in cases if c[0] in args.only.split(",")]
