@@ -184,10 +184,13 @@ def _curves(rows: list[dict], results: Path) -> None:
     for col, maze in enumerate(mazes):
         for r in (r for r in rows if r["env"] == f"maze2d:{maze}"):
             label = f"{r['algo']} s{r['seed']}"
+            # one colour per algorithm in both rows (BC has no Q curve), one line style per seed
+            style = {"color": f"C{ALGOS.index(r['algo']) if r['algo'] in ALGOS else len(ALGOS)}",
+                     "linestyle": ("-", "--", ":", "-.")[r["seed"] % 4], "label": label}
             curve = r.get("learning_curve") or []
             if curve:
                 axes[0][col].plot([c["step"] for c in curve], [c["return_mean"] for c in curve],
-                                  label=label)
+                                  **style)
             # the copy kept beside the results (commit-sized), else the run directory's
             kept = results / "metrics" / f"{run_name(maze, r['algo'], r['seed'])}.csv"
             path = kept if kept.is_file() else Path(r.get("metrics_csv", ""))
@@ -197,7 +200,7 @@ def _curves(rows: list[dict], results: Path) -> None:
                 key = next((k for k in ("q_data_mean", "q_mean") if data and k in data[0]), None)
                 if key:
                     axes[1][col].plot([int(d["step"]) for d in data],
-                                      [float(d[key]) for d in data], label=label)
+                                      [float(d[key]) for d in data], **style)
         axes[0][col].set(title=f"maze2d-{maze}", xlabel="gradient steps", ylabel="return")
         axes[1][col].set(xlabel="gradient steps", ylabel="Q on data actions")
         axes[0][col].legend(fontsize=6)
