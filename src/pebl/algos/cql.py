@@ -145,10 +145,7 @@ class CQL(SAC):
         else:
             actor_loss = (alpha * log_pi - q_pi).mean()
 
-        with torch.no_grad():  # SAC's target (td_target), from the values computed above
-            if cfg.backup_entropy:
-                q_next = q_next - alpha * next_log_pis[:, 0]
-            y = batch.reward + cfg.gamma * (1.0 - batch.terminal) * q_next
+        y = self.soft_backup(batch.reward, batch.terminal, q_next, next_log_pis[:, 0])
         log_density = torch.cat([
             torch.full((b, n), -a_dim * math.log(2.0), device=obs.device),
             next_log_pis[:, 1:], log_pis[:, 1:].detach(),

@@ -112,10 +112,7 @@ class PeblSAC(SAC):
         """Step 4's target from the target critics' per-head minima ``m_next [H, B]``."""
         cfg = self.config
         mu, sigma = ensemble_mean_std(m_next)
-        bound = mu - cfg.c_y * sigma
-        if cfg.backup_entropy:
-            bound = bound - self.alpha.value * next_log_pi
-        return reward + cfg.gamma * (1.0 - terminal) * bound
+        return self.soft_backup(reward, terminal, mu - cfg.c_y * sigma, next_log_pi)
 
     def update(self, batch: Batch) -> dict[str, Tensor]:
         cfg = self.config

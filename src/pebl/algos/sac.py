@@ -156,9 +156,17 @@ class SAC(Algorithm):
         next_log_pi: Tensor,
     ) -> Tensor:
         q_next = self.critic_target(next_obs, next_action).min(0).values[0]  # [B]
+        return self.soft_backup(reward, terminal, q_next, next_log_pi)
+
+    @torch.no_grad()
+    def soft_backup(
+        self, reward: Tensor, terminal: Tensor, value_next: Tensor, next_log_pi: Tensor
+    ) -> Tensor:
+        """``y = r + gamma (1 - d) [V(s', a') - alpha log pi(a'|s')]`` from the target critics'
+        value at (s', a') ``[B]`` (the entropy term only with ``backup_entropy``)."""
         if self.config.backup_entropy:
-            q_next = q_next - self.alpha.value * next_log_pi
-        return reward + self.config.gamma * (1.0 - terminal) * q_next
+            value_next = value_next - self.alpha.value * next_log_pi
+        return reward + self.config.gamma * (1.0 - terminal) * value_next
 
     # --- the step --------------------------------------------------------------------------
 
@@ -192,10 +200,7 @@ class SAC(Algorithm):
         metrics: dict[str, Tensor] = {}
         alpha = self.temperature_step(log_pi, metrics)
         actor_loss = (alpha * log_pi - q_pi).mean()
-        with torch.no_grad():
-            if cfg.backup_entropy:
-                q_next = q_next - alpha * next_log_pi
-            y = batch.reward + cfg.gamma * (1.0 - batch.terminal) * q_next
+        y = self.soft_backup(batch.reward, batch.terminal, q_next, next_log_pi)
         critic_loss = self.td_losses(q_data, y).mean()  # 0.5 / 0.5 over the two critics
         actor_norm, critic_norm = self.step_actor_and_critic(actor_loss, critic_loss)
         polyak_update(self.critic_target.trainable_parameters(), self.critic_params, cfg.tau)

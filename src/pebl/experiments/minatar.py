@@ -208,7 +208,6 @@ def _figures(summary: list[dict], results: Path) -> None:
     from pebl.io import atomic_path
 
     games = sorted({e["game"] for e in summary})
-    colours = COLOURS
 
     def series(game, algo, key):
         pts = sorted((e["epsilon"], e[key], *e[f"{key}_ci95"]) for e in summary
@@ -219,13 +218,13 @@ def _figures(summary: list[dict], results: Path) -> None:
     fig, axes = plt.subplots(1, len(games), figsize=(5 * len(games), 3.6), squeeze=False)
     for ax, game in zip(axes[0], games, strict=True):
         for algo, key, label, style, marker, colour in [
-            ("ddqn", "overestimation_mean", "DDQN", "-", "o", colours["ddqn"]),
+            ("ddqn", "overestimation_mean", "DDQN", "-", "o", COLOURS["ddqn"]),
             ("pebl_ddqn", "overestimation_mean", "PEBL DDQN (ensemble mean)", "-", "o",
-             colours["pebl_ddqn"]),
+             COLOURS["pebl_ddqn"]),
             ("pebl_ddqn", "overestimation_lower", "PEBL DDQN (lower bound)", "--", "s",
              "tab:cyan"),
             ("pebl_ddqn_frozen", "overestimation_mean", "PEBL DDQN, frozen prior torso (mean)",
-             "-", "^", colours["pebl_ddqn_frozen"]),
+             "-", "^", COLOURS["pebl_ddqn_frozen"]),
         ]:
             s = series(game, algo, key)
             if s:
@@ -246,8 +245,8 @@ def _figures(summary: list[dict], results: Path) -> None:
         for algo in ALGOS + VARIANTS:
             s = series(game, algo, "return_mean")
             if s:
-                ax.plot(s[0], s[1], marker="o", color=colours[algo], label=algo)
-                ax.fill_between(s[0], s[2], s[3], color=colours[algo], alpha=0.15)
+                ax.plot(s[0], s[1], marker="o", color=COLOURS[algo], label=algo)
+                ax.fill_between(s[0], s[2], s[3], color=COLOURS[algo], alpha=0.15)
         ax.set(title=game, xlabel="ε of the data-collection policy", ylabel="return")
         ax.legend(fontsize=8)
     fig.tight_layout()
