@@ -106,6 +106,40 @@ def test_finished_run_is_not_redone_and_other_settings_are_refused(tiny_dataset_
     assert main([*args, "--seed", "1"]) == 2
 
 
+def test_more_final_episodes_reevaluate_the_saved_policy_without_training(
+        tiny_dataset_file, tmp_path):
+    from pebl.cli import main
+
+    def args(run_dir, episodes):
+        return ["train", "--algo", "bc", "--dataset", str(tiny_dataset_file), "--run-dir",
+                str(tmp_path / run_dir), "--steps", "20", "--eval-episodes", str(episodes),
+                "--log-every", "10", "--checkpoint-every", "10", "--no-progress",
+                "--set", "hidden=8"]
+
+    assert main(args("r", 2)) == 0
+    metrics = (tmp_path / "r" / "metrics.csv").read_text()
+    first = json.loads((tmp_path / "r" / "result.json").read_text())
+    assert main(args("r", 5)) == 0
+    again = json.loads((tmp_path / "r" / "result.json").read_text())
+    assert (tmp_path / "r" / "metrics.csv").read_text() == metrics  # no training step redone
+    assert again["episodes"] == 5 and again["wall_time_s"] == first["wall_time_s"]
+    assert again["final_evaluation"]["replaces_episodes"] == 2
+    assert [c for c in again["learning_curve"] if c.get("final")][0]["episodes"] == 5
+    # the same numbers as a run that asked for 5 episodes from the start
+    assert main(args("fresh", 5)) == 0
+    fresh = json.loads((tmp_path / "fresh" / "result.json").read_text())
+    assert (again["return_mean"], again["overestimation"]) == (
+        fresh["return_mean"], fresh["overestimation"])
+    # a checkpoint whose identity still names eval_episodes (written before it left the
+    # identity) resumes
+    from pebl.train import same_identity
+
+    current = fresh["identity"]
+    old = {**current, "train_config": {**current["train_config"], "eval_episodes": 50}}
+    assert same_identity(old, current)
+    assert not same_identity({**old, "algo": "ddqn"}, current)
+
+
 def test_same_seed_same_numbers(tiny_dataset_file, tmp_path):
     from pebl.cli import main
 
@@ -173,6 +207,7 @@ def test_grid_refuses_to_mix_scales(tmp_path):
     path = tmp_path / "r.json"
     path.write_text(json.dumps({"gradient_steps": 200, "episodes": 3, "profile": "tiny"}))
     assert reuse_result(path, 200, 3)
+    assert not reuse_result(path, 200, 5)  # trained again, training re-evaluates it
     with pytest.raises(PeblError, match="another scale"):
         reuse_result(path, 15_000, 100)
     assert not reuse_result(tmp_path / "missing.json", 1, 1)

@@ -58,7 +58,9 @@ class TrainConfig:
 
 # Settings that do not change the numbers, or (speed options) that are named in a run's
 # identity only when set, so runs made before the options existed still resume and match.
-_NOT_IN_IDENTITY = ("progress",)
+# The final evaluation's episode count is one of them: a finished run asked for more episodes
+# re-evaluates its saved final policy (``_reevaluate``) instead of training again.
+_NOT_IN_IDENTITY = ("progress", "eval_episodes")
 _IN_IDENTITY_WHEN_SET = {k: getattr(TrainConfig(), k) for k in ("compile", "precision")}
 
 
@@ -68,6 +70,15 @@ def run_identity_config(cfg: TrainConfig) -> dict[str, Any]:
         if k not in _NOT_IN_IDENTITY
         and not (k in _IN_IDENTITY_WHEN_SET and v == _IN_IDENTITY_WHEN_SET[k])
     }
+
+
+def same_identity(stored: dict | None, current: dict) -> bool:
+    """Whether a stored run identity is this run's; settings later moved out of the identity
+    (``_NOT_IN_IDENTITY``) are ignored in identities written before the move."""
+    if not isinstance(stored, dict) or not isinstance(stored.get("train_config"), dict):
+        return False
+    tc = {k: v for k, v in stored["train_config"].items() if k not in _NOT_IN_IDENTITY}
+    return {**stored, "train_config": tc} == current
 
 
 def fingerprint(data: Transitions) -> str:
@@ -176,7 +187,10 @@ def train(
     }
     if result_path.exists():
         stored = json.loads(result_path.read_text())
-        if stored.get("identity") == identity:
+        if same_identity(stored.get("identity"), identity):
+            if stored.get("episodes") != cfg.eval_episodes:
+                stored = _reevaluate(stored, run_dir / "policy.pt", cfg)
+                write_json(result_path, stored)
             return stored
         raise PeblError(f"{run_dir} holds a finished run with other settings; use a new --run-dir")
 
@@ -200,7 +214,7 @@ def train(
         ck = load_torch(ckpt_path)
         if ck.get("format") != CHECKPOINT_FORMAT:
             raise PeblError(f"checkpoint {ckpt_path}: not a pebl training checkpoint")
-        if json.loads(ck["identity_json"]) != identity:
+        if not same_identity(json.loads(ck["identity_json"]), identity):
             raise PeblError(f"{run_dir} holds a run with other settings; use a new --run-dir")
         try:
             algo.load_state_dict(ck["algorithm"])
@@ -302,13 +316,7 @@ def train(
         "dataset": info,
         "seed": cfg.seed,
         "gradient_steps": step,
-        "episodes": summary["episodes"],
-        "return_mean": summary["return_mean"],
-        "return_std": summary["return_std"],
-        "normalized_score": normalized_score(env_id, summary["return_mean"]),
-        "overestimation": summary["overestimation"],
-        "episode_length_mean": summary["length_mean"],
-        "truncated_episodes": summary["truncated_episodes"],
+        **_final_fields(env_id, summary),
         "eval_step_cap": make_eval_env().max_episode_steps,
         "learning_curve": history,
         "command": command_line(),
@@ -323,6 +331,47 @@ def train(
     if ckpt_path.exists():
         ckpt_path.unlink()  # the run is complete; policy.pt and result.json remain
     return result
+
+
+def _final_fields(env_id: str, summary: dict) -> dict[str, Any]:
+    return {
+        "episodes": summary["episodes"],
+        "return_mean": summary["return_mean"],
+        "return_std": summary["return_std"],
+        "normalized_score": normalized_score(env_id, summary["return_mean"]),
+        "overestimation": summary["overestimation"],
+        "episode_length_mean": summary["length_mean"],
+        "truncated_episodes": summary["truncated_episodes"],
+    }
+
+
+def _reevaluate(stored: dict, policy_path: Path, cfg: TrainConfig) -> dict:
+    """A finished run's final evaluation over ``cfg.eval_episodes`` episodes instead of the
+    stored count: the saved final policy, on the same evaluation seed; training is untouched."""
+    if not policy_path.is_file():
+        raise PeblError(f"{policy_path}: missing, so the finished run cannot be re-evaluated "
+                        f"over {cfg.eval_episodes} episodes")
+    algo, _ = load_policy(policy_path, cfg.device)
+    env_id = stored["env"]
+    t0 = time.time()
+    final = evaluate(algo, lambda: make_env(env_id, max_episode_steps=cfg.eval_step_cap),
+                     cfg.eval_episodes, _eval_seed(stored["seed"], 0), cfg.eval_num_envs,
+                     gamma=float(stored.get("config", {}).get("gamma", 0.99)))
+    summary = final.summary()
+    curve = [c for c in stored.get("learning_curve", []) if not c.get("final")]
+    return {
+        **stored,
+        **_final_fields(env_id, summary),
+        "learning_curve": [*curve, {"step": stored["gradient_steps"], **summary, "final": True}],
+        "train_config": {**stored.get("train_config", {}), "eval_episodes": cfg.eval_episodes},
+        "final_evaluation": {
+            "episodes": cfg.eval_episodes,
+            "replaces_episodes": stored.get("episodes"),
+            "what": "the saved final policy (policy.pt) re-evaluated; training unchanged",
+            "command": command_line(),
+            "wall_time_s": time.time() - t0,
+        },
+    }
 
 
 def load_policy(path: str | Path, device: str = "cpu"):

@@ -16,18 +16,19 @@ def schedule(every: int, log_every: int, steps: int) -> int:
 
 
 def reuse_result(path: Path, steps: int, episodes: int) -> bool:
-    """True if ``path`` holds a finished run at this scale; a run at another scale is an error
-    (it would silently mix into the aggregate)."""
+    """True if ``path`` holds a finished run at this scale. A run with another final-evaluation
+    episode count is not reused (training returns it re-evaluated, see ``pebl.train``); a run
+    with another step count is an error (it would silently mix into the aggregate)."""
     if not path.exists():
         return False
     stored = json.loads(path.read_text())
-    if stored.get("gradient_steps") != steps or stored.get("episodes") != episodes:
+    if stored.get("gradient_steps") != steps:
         raise PeblError(
             f"{path} holds a run at another scale ({stored.get('gradient_steps')} steps, "
             f"{stored.get('episodes')} episodes; profile {stored.get('profile')}); use another "
             "--results directory"
         )
-    return True
+    return stored.get("episodes") == episodes
 
 
 def keep_metrics(metrics_csv: Path, results: Path, name: str) -> None:

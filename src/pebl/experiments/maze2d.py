@@ -55,7 +55,7 @@ PROFILES = {
     # The thesis protocol: 500k gradient steps, H = 15, 256x256 networks, 100 final episodes.
     "full": Profile(500_000, (0, 1), 100, 25_000, 10),
     # What this 2-core machine can run: see results/maze2d/README.md.
-    "small": Profile(30_000, (0, 1), 50, 5_000, 10),
+    "small": Profile(30_000, (0, 1), 100, 5_000, 10),
     # For tests and smoke runs only.
     "tiny": Profile(40, (0,), 2, 20, 1, (("heads", "3"), ("hidden", "16,16")),
                     {"umaze": 3_000, "medium": 3_000, "large": 3_000}, checkpoint_every=20),
@@ -167,8 +167,45 @@ def aggregate(results: Path) -> dict:
         f"{k} {' / '.join(map(str, v))}" for k, v in CORL.items()) + " (umaze / medium / large)"]
     with atomic_path(results / "summary.md") as tmp:
         tmp.write_text("\n".join(lines) + "\n")
+    with atomic_path(results / "runs.md") as tmp:
+        tmp.write_text(run_table(rows))
     _curves(rows, results)
     return {"cells": len(summary), "runs": len(rows)}
+
+
+NAMES = {"pebl_sac": "PEBL SAC", "sac": "SAC", "bc_gaussian": "BC", "bcq_vae": "BCQ",
+         "cql": "CQL"}
+
+
+def run_table(rows: list[dict]) -> str:
+    """One line per run: final score, return, best mid-training evaluation, over-estimation of
+    the start value, how the update ran and its wall time, the thesis's score."""
+    from pebl.envs.scores import normalized_score
+
+    def order(r: dict) -> tuple:
+        maze = r["env"].partition(":")[2]
+        return (MAZES.index(maze) if maze in MAZES else len(MAZES), maze,
+                ALGOS.index(r["algo"]) if r["algo"] in ALGOS else len(ALGOS), r["seed"])
+
+    lines = ["| maze | algorithm | seed | normalised score, final (episodes) | return | "
+             "best 10-episode evaluation (step) | over-estimation at s₀ | update, wall time | "
+             "thesis (500k) |", "|---|---|---:|---:|---:|---:|---:|---|---:|"]
+    for r in sorted(rows, key=order):
+        maze = r["env"].partition(":")[2]
+        during = [c for c in r.get("learning_curve") or [] if not c.get("final")]
+        best = max(during, key=lambda c: c["return_mean"], default=None)
+        best_text = "—" if best is None else (
+            f"{normalized_score(r['env'], best['return_mean']):.1f} ({best['step'] // 1000}k)")
+        over = (r.get("overestimation") or {}).get("mean")
+        thesis = THESIS.get(r["algo"], (None,) * 3)[MAZES.index(maze)] if maze in MAZES else None
+        lines.append(
+            f"| {maze} | {NAMES.get(r['algo'], r['algo'])} | {r['seed']} | "
+            f"**{r['normalized_score']:.1f}** ({r['episodes']}) | "
+            f"{r['return_mean']:.2f} ± {r['return_std']:.2f} | {best_text} | "
+            f"{'—' if over is None else f'{over:+.1f}'} | "
+            f"{speed_label(r)}, {r['wall_time_s'] / 60:.0f} min | "
+            f"{'—' if thesis is None else f'{thesis:.1f}'} |")
+    return "\n".join(lines) + "\n"
 
 
 def _curves(rows: list[dict], results: Path) -> None:
