@@ -5,7 +5,7 @@ import json
 from pebl.cli import main
 
 
-def test_tiny_maze2d_grid_and_uncertainty_map(tmp_path):
+def test_tiny_maze2d_grid_and_uncertainty_map(tmp_path, capsys):
     results = tmp_path / "results"
     args = ["experiment", "maze2d", "--profile", "tiny", "--mazes", "umaze",
             "--algos", "pebl_sac,sac,bc_gaussian", "--data-dir", str(tmp_path / "data"),
@@ -28,6 +28,9 @@ def test_tiny_maze2d_grid_and_uncertainty_map(tmp_path):
                  str(tmp_path / "data" / "maze2d-umaze-v1_seed0_n3000.hdf5"), "--out", str(out),
                  "--resolution", "12"]) == 0
     assert out.stat().st_size > 1000
+    stats = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    # umaze has an inner wall (the U's bar) besides the outer band: every class is populated
+    assert all(stats[f"penalty_mean_{k}"] > 0 for k in ("corridors", "inner_walls", "outer_walls"))
     sac_policy = tmp_path / "runs" / "tiny" / "umaze" / "seed0" / "sac" / "policy.pt"
     assert main(["uncertainty-map", str(sac_policy), "--dataset",
                  str(tmp_path / "data" / "maze2d-umaze-v1_seed0_n3000.hdf5"), "--out",

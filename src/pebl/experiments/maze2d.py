@@ -260,7 +260,13 @@ def uncertainty_map(policy_path: str | Path, dataset: str | Path, out: str | Pat
     import torch
 
     from pebl.data import load_dataset
-    from pebl.envs.maze2d import maze_extent, parse_maze2d_name, wall_rectangles
+    from pebl.envs.maze2d import (
+        CENTER_SHIFT,
+        maze_extent,
+        maze_walls,
+        parse_maze2d_name,
+        wall_rectangles,
+    )
     from pebl.io import atomic_path
     from pebl.train import load_policy
 
@@ -287,29 +293,40 @@ def uncertainty_map(policy_path: str | Path, dataset: str | Path, out: str | Pat
     density, _, _ = np.histogram2d(pos[:, 0], pos[:, 1], bins=[resolution, resolution],
                                    range=[[x0, x1], [y0, y1]])
     walls = wall_rectangles(maze)
+    # Each grid point's maze cell: wall (outer band or inner) or corridor.
+    grid = maze_walls(maze)
+    ci = np.clip(np.rint(gx - CENTER_SHIFT).astype(int), 0, grid.shape[0] - 1)
+    cj = np.clip(np.rint(gy - CENTER_SHIFT).astype(int), 0, grid.shape[1] - 1)
+    wall = grid[ci, cj]
+    outer = (ci == 0) | (cj == 0) | (ci == grid.shape[0] - 1) | (cj == grid.shape[1] - 1)
+    seen = density > 0
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.6))
     for ax, values, title in ((axes[0], penalty, "penalty C_π·σ(s, π(s))"),
                               (axes[1], lower, "penalised value μ − C_π·σ")):
+        # clipped to the 2nd-98th percentiles: the outer corners would otherwise set the scale
+        lo, hi = np.percentile(values, [2, 98])
         im = ax.imshow(values.T, origin="lower", extent=(x0, x1, y0, y1), cmap="viridis",
-                       aspect="equal")
-        ax.contourf(xs, ys, (density.T > 0).astype(float), levels=[0.5, 1.5],
-                    colors="white", alpha=0.18)
+                       aspect="equal", vmin=lo, vmax=hi)
+        ax.contour(xs, ys, np.log1p(density.T), levels=4, colors="0.85", linewidths=0.6)
         for rect in walls:
             ax.add_patch(plt.Rectangle((rect[0], rect[1]), rect[2] - rect[0], rect[3] - rect[1],
                                        fill=False, edgecolor="red", lw=0.8))
         ax.set(title=title, xlabel="x", ylabel="y")
         fig.colorbar(im, ax=ax, shrink=0.8)
-    fig.suptitle(f"maze2d-{maze}: {identity['algo']} (light: positions present in the data)")
+    fig.suptitle(f"maze2d-{maze}: {identity['algo']} (grey contours: log data density; "
+                 "red: walls)")
     fig.tight_layout()
     with atomic_path(out) as tmp:
         fig.savefig(tmp, format="png", dpi=120)
     plt.close(fig)
-    inside = density.ravel() > 0
+
+    def mean(where: np.ndarray) -> float | None:
+        return float(penalty[where].mean()) if where.any() else None
+
     return {"out": str(out), "c_pi": c_pi,
-            "penalty_mean_on_data": float(penalty.ravel()[inside].mean()) if inside.any()
-            else None,
-            "penalty_mean_off_data": float(penalty.ravel()[~inside].mean()) if (~inside).any()
-            else None}
+            "penalty_mean_on_data": mean(seen), "penalty_mean_off_data": mean(~seen),
+            "penalty_mean_corridors": mean(~wall), "penalty_mean_inner_walls": mean(wall & ~outer),
+            "penalty_mean_outer_walls": mean(wall & outer)}
 
 
 def uncertainty_map_arguments(p: argparse.ArgumentParser) -> None:
