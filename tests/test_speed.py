@@ -107,3 +107,12 @@ def test_compiled_baseline_update_matches_eager(name):
         m_ref, m_fast = ref.update(batch), fast.update(batch)
     assert relative_difference(last_gradients(fast), last_gradients(ref)) < 1e-4
     assert abs(float(m_fast["critic_loss"]) - float(m_ref["critic_loss"])) < 1e-4
+
+
+def test_fast_wrappers_are_cached_per_function_not_per_name():
+    ref, fast = _pair(SpeedOptions(precision="bf16"))
+    # two modules' forwards share a name but are different functions of different objects
+    actor, critic = fast.fast(fast.actor.forward), fast.fast(fast.critic.forward)
+    assert actor is not critic
+    assert fast.fast(fast.critic.forward) is critic  # a fresh binding finds the cached wrapper
+    assert len(fast._fast) == 2

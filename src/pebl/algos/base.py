@@ -42,7 +42,7 @@ class Algorithm:
         self.checkpointed: dict[str, Any] = {}
         self.device = torch.device("cpu")
         self.speed = SpeedOptions()
-        self._fast: dict[str, Any] = {}
+        self._fast: dict[Any, Any] = {}
 
     def set_speed(self, options: SpeedOptions) -> None:
         """Run the heavy maths of :meth:`update` compiled and/or in bf16 (``pebl.speed``)."""
@@ -53,11 +53,15 @@ class Algorithm:
         return {**self.__dict__, "_fast": {}}
 
     def fast(self, fn: Any) -> Any:
-        """``fn`` (a method holding an update's forward maths) under the speed options."""
-        key = fn.__name__
-        if key not in self._fast:
-            self._fast[key] = accelerate(fn, self.speed, self.device)
-        return self._fast[key]
+        """``fn`` (a method holding an update's forward maths) under the speed options.
+
+        Cached per function: a bound method is equal to (and hashes like) every other binding of
+        the same function to the same object, so two modules' ``forward``s stay apart. Pass a
+        method or a module-level function, not a lambda made afresh at each call (each would
+        be compiled anew)."""
+        if fn not in self._fast:
+            self._fast[fn] = accelerate(fn, self.speed, self.device)
+        return self._fast[fn]
 
     def attach_data(self, data: Transitions) -> None:
         """Called by the trainer with the data set that every ``batch.index`` points into
