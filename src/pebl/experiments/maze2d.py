@@ -36,6 +36,8 @@ THESIS = {
     "pebl_sac": (151.1, 146.6, 129.5), "sac": (88.2, 26.1, -1.9),
     "bc_gaussian": (3.8, 30.3, 5.0), "bcq_vae": (12.8, 8.3, 6.2),
 }
+NAMES = {"pebl_sac": "PEBL SAC", "sac": "SAC", "bc_gaussian": "BC", "bcq_vae": "BCQ",
+         "cql": "CQL"}
 CORL = {"SAC-N": (130.6, 88.6, 204.8), "EDAC": (95.3, 57.0, 95.6), "CQL": (-8.9, 86.1, 23.8)}
 
 
@@ -163,6 +165,24 @@ def aggregate(results: Path) -> dict:
                      f"{', '.join(e['speed_options'])} | "
                      f"{e['normalized_score_mean']:.1f} [{e['normalized_score_ci95'][0]:.1f}, "
                      f"{e['normalized_score_ci95'][1]:.1f}] | {thesis} |")
+    # The same cells laid out as thesis Table 7.1: one row per algorithm, one column per maze.
+    by_cell = {(e["maze"], e["algo"]): e for e in summary}
+    lines += ["", "| algorithm | " + " | ".join(MAZES) + " |", "|---|" + "---:|" * len(MAZES)]
+    for algo in (a for a in ALGOS if any(k[1] == a for k in by_cell)):
+        cells = []
+        for m in MAZES:
+            e = by_cell.get((m, algo))
+            thesis = THESIS.get(algo, (None,) * 3)[MAZES.index(m)]
+            if e is None:
+                cells.append("—")
+                continue
+            low, high = e["normalized_score_ci95"]
+            cells.append(f"{e['normalized_score_mean']:.1f} ± {(high - low) / 2:.1f} "
+                         f"(n = {len(e['seeds'])}"
+                         + ("" if thesis is None else f"; thesis {thesis:.1f}") + ")")
+        lines.append(f"| {NAMES.get(algo, algo)} | " + " | ".join(cells) + " |")
+    lines += ["", "Mean over seeds ± half the 95 % bootstrap interval of the mean (over seeds; "
+              "with 2 seeds it spans their two values)."]
     lines += ["", "CORL final normalised scores (4 seeds): " + "; ".join(
         f"{k} {' / '.join(map(str, v))}" for k, v in CORL.items()) + " (umaze / medium / large)"]
     with atomic_path(results / "summary.md") as tmp:
@@ -171,10 +191,6 @@ def aggregate(results: Path) -> dict:
         tmp.write_text(run_table(rows))
     _curves(rows, results)
     return {"cells": len(summary), "runs": len(rows)}
-
-
-NAMES = {"pebl_sac": "PEBL SAC", "sac": "SAC", "bc_gaussian": "BC", "bcq_vae": "BCQ",
-         "cql": "CQL"}
 
 
 def run_table(rows: list[dict]) -> str:
