@@ -291,10 +291,7 @@ def train(
             checkpoint()  # the last one too: a kill during the final evaluation loses no steps
     bar.close()
 
-    gamma = float(getattr(algo_config, "gamma", 0.99))
-    final = evaluate(algo, make_eval_env, cfg.eval_episodes, _eval_seed(cfg.seed, 0),
-                     cfg.eval_num_envs, gamma=gamma)
-    summary = final.summary()
+    summary = _final_evaluation(algo, env_id, cfg.seed, cfg)
     history = [*history, {"step": step, **summary, "final": True}]
     if writer is not None:
         writer.add_scalar("eval/return_mean", summary["return_mean"], step)
@@ -333,6 +330,14 @@ def train(
     return result
 
 
+def _final_evaluation(algo: Any, env_id: str, seed: int, cfg: TrainConfig) -> dict[str, Any]:
+    """The final policy's evaluation summary over ``cfg.eval_episodes`` episodes, on the run's
+    fixed evaluation seeds (the same episodes for every algorithm of a seed)."""
+    return evaluate(algo, lambda: make_env(env_id, max_episode_steps=cfg.eval_step_cap),
+                    cfg.eval_episodes, _eval_seed(seed, 0), cfg.eval_num_envs,
+                    gamma=float(getattr(algo.config, "gamma", 0.99))).summary()
+
+
 def _final_fields(env_id: str, summary: dict) -> dict[str, Any]:
     return {
         "episodes": summary["episodes"],
@@ -347,21 +352,17 @@ def _final_fields(env_id: str, summary: dict) -> dict[str, Any]:
 
 def _reevaluate(stored: dict, policy_path: Path, cfg: TrainConfig) -> dict:
     """A finished run's final evaluation over ``cfg.eval_episodes`` episodes instead of the
-    stored count: the saved final policy, on the same evaluation seed; training is untouched."""
+    stored count: the saved final policy, on the same evaluation seeds; training is untouched."""
     if not policy_path.is_file():
         raise PeblError(f"{policy_path}: missing, so the finished run cannot be re-evaluated "
                         f"over {cfg.eval_episodes} episodes")
     algo, _ = load_policy(policy_path, cfg.device)
-    env_id = stored["env"]
     t0 = time.time()
-    final = evaluate(algo, lambda: make_env(env_id, max_episode_steps=cfg.eval_step_cap),
-                     cfg.eval_episodes, _eval_seed(stored["seed"], 0), cfg.eval_num_envs,
-                     gamma=float(stored.get("config", {}).get("gamma", 0.99)))
-    summary = final.summary()
+    summary = _final_evaluation(algo, stored["env"], stored["seed"], cfg)
     curve = [c for c in stored.get("learning_curve", []) if not c.get("final")]
     return {
         **stored,
-        **_final_fields(env_id, summary),
+        **_final_fields(stored["env"], summary),
         "learning_curve": [*curve, {"step": stored["gradient_steps"], **summary, "final": True}],
         "train_config": {**stored.get("train_config", {}), "eval_episodes": cfg.eval_episodes},
         "final_evaluation": {

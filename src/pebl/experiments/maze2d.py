@@ -41,6 +41,10 @@ NAMES = {"pebl_sac": "PEBL SAC", "sac": "SAC", "bc_gaussian": "BC", "bcq_vae": "
 CORL = {"SAC-N": (130.6, 88.6, 204.8), "EDAC": (95.3, 57.0, 95.6), "CQL": (-8.9, 86.1, 23.8)}
 
 
+def thesis_score(algo: str, maze: str) -> float | None:
+    return THESIS.get(algo, (None,) * len(MAZES))[MAZES.index(maze)] if maze in MAZES else None
+
+
 @dataclass(frozen=True)
 class Profile:
     steps: int
@@ -152,8 +156,7 @@ def aggregate(results: Path) -> dict:
             "normalized_score_mean": score[0], "normalized_score_ci95": [score[1], score[2]],
             "return_mean": sum(r["return_mean"] for r in runs) / len(runs),
             "speed_options": sorted({speed_label(r) for r in runs}),
-            "thesis": THESIS.get(algo, (None,) * 3)[MAZES.index(maze)] if maze in MAZES
-            else None,
+            "thesis": thesis_score(algo, maze),
         })
     write_json(results / "summary.json", summary)
     lines = ["| maze | algo | seeds | steps | update | normalised score (95% CI) | thesis |",
@@ -172,7 +175,7 @@ def aggregate(results: Path) -> dict:
         cells = []
         for m in MAZES:
             e = by_cell.get((m, algo))
-            thesis = THESIS.get(algo, (None,) * 3)[MAZES.index(m)]
+            thesis = thesis_score(algo, m)
             if e is None:
                 cells.append("—")
                 continue
@@ -213,7 +216,7 @@ def run_table(rows: list[dict]) -> str:
         best_text = "—" if best is None else (
             f"{normalized_score(r['env'], best['return_mean']):.1f} ({best['step'] // 1000}k)")
         over = (r.get("overestimation") or {}).get("mean")
-        thesis = THESIS.get(r["algo"], (None,) * 3)[MAZES.index(maze)] if maze in MAZES else None
+        thesis = thesis_score(r["algo"], maze)
         lines.append(
             f"| {maze} | {NAMES.get(r['algo'], r['algo'])} | {r['seed']} | "
             f"**{r['normalized_score']:.1f}** ({r['episodes']}) | "
@@ -277,11 +280,11 @@ def uncertainty_map(policy_path: str | Path, dataset: str | Path, out: str | Pat
 
     from pebl.data import load_dataset
     from pebl.envs.maze2d import (
-        CENTER_SHIFT,
         maze_extent,
         maze_walls,
         parse_maze2d_name,
         wall_rectangles,
+        xy_to_cell,
     )
     from pebl.io import atomic_path
     from pebl.train import load_policy
@@ -311,8 +314,9 @@ def uncertainty_map(policy_path: str | Path, dataset: str | Path, out: str | Pat
     walls = wall_rectangles(maze)
     # Each grid point's maze cell: wall (outer band or inner) or corridor.
     grid = maze_walls(maze)
-    ci = np.clip(np.rint(gx - CENTER_SHIFT).astype(int), 0, grid.shape[0] - 1)
-    cj = np.clip(np.rint(gy - CENTER_SHIFT).astype(int), 0, grid.shape[1] - 1)
+    cells = xy_to_cell(np.stack([gx, gy], -1))
+    ci = np.clip(cells[..., 0], 0, grid.shape[0] - 1)
+    cj = np.clip(cells[..., 1], 0, grid.shape[1] - 1)
     wall = grid[ci, cj]
     outer = (ci == 0) | (cj == 0) | (ci == grid.shape[0] - 1) | (cj == grid.shape[1] - 1)
     seen = density > 0
