@@ -1,0 +1,69 @@
+"""Where one algorithm's update spends its time: torch.profiler's table over repeated updates.
+
+    python benchmarks/profile_update.py [--algo pebl_sac] [--shape maze2d] [--option compile+bf16]
+                                        [--updates 20] [--threads N] [--rows 25]
+
+Same fixed batch and construction as ``bench_updates.py`` (its ``--only``/``--options`` names).
+Prints the ops sorted by self CPU time, with their share of the profiled total and ms per update;
+compiled kernels appear as ``Torch-Compiled Region`` children (``kernel_*``/``cpp_fused_*``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+from torch.profiler import ProfilerActivity, profile
+
+sys.path.insert(0, str(Path(__file__).parent))
+from bench_updates import OPTIONS, SHAPES, attach_data_set, make_batch  # noqa: E402
+
+from pebl import algos  # noqa: E402
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--algo", default="pebl_sac")
+    parser.add_argument("--shape", default="maze2d", choices=sorted(SHAPES))
+    parser.add_argument("--option", default="compile+bf16", choices=sorted(OPTIONS))
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=INT",
+                        help="config override, e.g. heads=15 or prior_torso=frozen")
+    parser.add_argument("--updates", type=int, default=20)
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--rows", type=int, default=25)
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    overrides = {}
+    for item in args.set:
+        key, value = item.split("=", 1)
+        overrides[key] = int(value) if value.isdigit() else value
+    _, config_cls, _ = algos.lookup(args.algo)
+    config = config_cls(**overrides)
+    torch.manual_seed(0)
+    obs_shape, actions = SHAPES[args.shape]
+    algo = algos.build(args.algo, obs_shape, actions, config)
+    batch = make_batch(args.shape, getattr(config, "heads", 0), "cpu")
+    if overrides.get("prior_torso") == "frozen":
+        attach_data_set(algo, batch, args.shape)
+    algo.set_speed(OPTIONS[args.option])
+    for _ in range(5):  # compilation and warm-up outside the profile
+        algo.update(batch)
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(args.updates):
+            algo.update(batch)
+    events = prof.key_averages()
+    total = sum(e.self_cpu_time_total for e in events)
+    print(f"{args.algo} {args.shape} {args.option}: {total / 1e3 / args.updates:.1f} ms per "
+          f"profiled update ({torch.get_num_threads()} threads)")
+    print(f"{'op':<60} {'share':>7} {'ms/update':>10} {'calls/update':>13}")
+    for e in sorted(events, key=lambda e: -e.self_cpu_time_total)[: args.rows]:
+        ms = e.self_cpu_time_total / 1e3 / args.updates
+        print(f"{e.key[:60]:<60} {e.self_cpu_time_total / total:>7.1%} {ms:>10.2f} "
+              f"{e.count / args.updates:>13.1f}")
+
+
+if __name__ == "__main__":
+    main()
