@@ -3,19 +3,23 @@
     python benchmarks/bench_floor.py [--only pebl_sac,pebl_ddqn] [--seconds 4] [--threads N]
                                      [--json out.json]
 
-For each case, one eager update (float32, and bf16 autocast: the matmuls a ``compile+bf16``
-update runs are the same ones, fused or not) is traced below autograd and autocast with a
-``TorchDispatchMode``. Every matmul and convolution it calls (``mm``, ``addmm``, ``bmm``,
-``baddbmm``, ``convolution``, ``convolution_backward``) is then replayed alone, in order, on
-tensors of the same shapes, strides and dtypes, sharing storage where the update's operands did,
-and the sequence is timed (median over ``--seconds``); each call is also timed alone, repeated,
-with its operands hot in cache ("warm"), a lower bound still. The sequence's time is a floor
-for the update: no fusion or scheduling of the other work can make the update faster than the
-matmuls it must do, at the shapes it does them. The script prints it with the ceiling it puts
-on the ratio to the 1024^3 float32 matmul rate (the ratio ``bench_updates.py`` reports), the
-whole update's time for comparison, and the machine's measured copy bandwidth for 1-32 MB
-tensors (the size of one ensemble activation), which bounds the elementwise work (bias, ELU,
-prior additions, casts, Adam) that the matmul floor leaves out.
+For each case, one eager update (float32, or under bf16 autocast for the bf16 options) is traced
+below autograd and autocast with a ``TorchDispatchMode``. Every matmul and convolution it calls
+(``mm``, ``addmm``, ``bmm``, ``baddbmm``, ``convolution``, ``convolution_backward``) is then
+replayed alone, in order, on tensors of the same shapes, strides and dtypes, sharing storage
+where the update's operands did, and the sequence is timed (fastest of repeats over
+``--seconds``): "all". "solid" replays only the matmuls without a dimension of size 1: the
+others (an output layer's [.., 256] x [256, 1] and its gradient's outer product) are
+reductions and broadcasts that ``torch.compile`` may fold into its fused kernels (the compiled
+PEBL SAC update calls 19 of the 29 ``bmm`` its eager update calls), so "solid" is the floor that
+holds for compiled updates too: no fusion or scheduling of the other work can make an update
+faster than the matmuls it must do, at the shapes and in the memory layout it does them. "warm":
+each solid matmul timed alone, repeated with its operands hot in cache, summed (what the
+matmuls would cost if every operand were in cache). The script prints the solid floor's ceiling
+on updates/s and on the ratio to the 1024^3 float32 matmul rate (the ratio ``bench_updates.py``
+reports), the whole update's median time with the option, and the machine's copy bandwidth for
+1-32 MiB tensors (one ensemble activation is 4-8 MiB), which bounds the elementwise work (bias,
+ELU, prior additions, casts, Adam) that the matmul floor leaves out.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 import torch
@@ -84,12 +89,35 @@ def materialise(x, storages: dict):
     return x
 
 
+def min_time(fn, seconds: float, warmup: int = 2) -> float:
+    """Fastest of repeated calls of ``fn`` over ``seconds`` (a floor wants the best case)."""
+    for _ in range(warmup):
+        fn()
+    best, end, n = float("inf"), time.perf_counter() + seconds, 0
+    while time.perf_counter() < end or n < 3:
+        t = time.perf_counter()
+        fn()
+        best, n = min(best, time.perf_counter() - t), n + 1
+    return best
+
+
+def degenerate(f, args: list) -> bool:
+    """A matmul with a dimension of size 1 (an output layer's [.., 256] x [256, 1], its
+    gradient's outer product): a reduction or broadcast, which a compiler may fold into its
+    fused elementwise kernels (the compiled PEBL SAC update calls 19 of its 29 bmm)."""
+    if f not in (aten.mm.default, aten.addmm.default, aten.bmm.default, aten.baddbmm.default):
+        return False
+    a, b = (args[1], args[2]) if f in (aten.addmm.default, aten.baddbmm.default) else args[:2]
+    return 1 in (a.shape[-2], a.shape[-1], b.shape[-1])
+
+
 def copy_bandwidth(megabytes: int, seconds: float = 0.5) -> float:
-    """GB/s moved (read + write) by a float32 copy of a tensor of this size (best timing)."""
+    """GB/s (1e9 bytes) moved, read + write, by the fastest float32 copy of a tensor of this
+    many MiB."""
     a = torch.randn(megabytes * 2**20 // 4)
     b = torch.empty_like(a)
-    t = time_per_call(lambda: b.copy_(a), warmup=3, seconds=seconds)
-    return 2 * megabytes / 1024 / t
+    t = min_time(lambda: b.copy_(a), seconds)
+    return 2 * megabytes * 2**20 / 1e9 / t
 
 
 def floor_case(name: str, shape: str, overrides: dict, option: str, seconds: float,
@@ -112,14 +140,17 @@ def floor_case(name: str, shape: str, overrides: dict, option: str, seconds: flo
     storages: dict = {}
     calls = [(f, materialise(a, storages), materialise(k, storages)) for f, a, k in trace.calls]
 
-    def replay() -> None:
-        for f, a, k in calls:
+    solid = [c for c in calls if not degenerate(c[0], c[1])]
+
+    def replay(seq: list) -> None:
+        for f, a, k in seq:
             f(*a, **k)
 
-    floor = time_per_call(replay, seconds=seconds)
-    warm = 0.0  # each call repeated on its own: operands hot in cache
-    for f, a, k in calls:
-        t = time_per_call(lambda f=f, a=a, k=k: f(*a, **k), warmup=2, seconds=0.1)
+    floor = min_time(lambda: replay(calls), seconds)
+    floor_solid = min_time(lambda: replay(solid), seconds)
+    warm = 0.0  # each solid call repeated on its own: operands hot in cache
+    for f, a, k in solid:
+        t = min_time(lambda f=f, a=a, k=k: f(*a, **k), 0.25)
         warm += t
         if show_calls:
             shapes = [(tuple(x.shape), str(x.dtype)[6:], "contig" if x.is_contiguous() else
@@ -128,10 +159,12 @@ def floor_case(name: str, shape: str, overrides: dict, option: str, seconds: flo
     algo.set_speed(OPTIONS[option])
     whole = time_per_call(lambda: algo.update(batch), seconds=seconds)
     return {"algo": name, "shape": shape, "option": option, **overrides,
-            "matmul_calls": len(calls), "gflop_per_update": flops / 1e9,
-            "matmul_floor_ms": 1e3 * floor, "matmul_warm_floor_ms": 1e3 * warm,
-            "update_ms": 1e3 * whole,
-            "matmul_share_of_update": floor / whole}
+            "traced": "bf16 autocast" if "bf16" in option else "float32",
+            "matmul_calls": len(calls), "solid_matmul_calls": len(solid),
+            "gflop_per_update": flops / 1e9,
+            "matmul_floor_ms": 1e3 * floor, "solid_matmul_floor_ms": 1e3 * floor_solid,
+            "solid_matmul_warm_ms": 1e3 * warm, "update_ms": 1e3 * whole,
+            "solid_matmul_share_of_update": floor_solid / whole}
 
 
 def main() -> None:
@@ -156,25 +189,28 @@ def main() -> None:
     print(f"float32 matmul (1024^3): {rate32:.1f} GFLOP/s; bfloat16: {rate16:.1f} GFLOP/s")
     print("copy bandwidth (read + write): "
           + ", ".join(f"{mb} MB {gbs:.1f} GB/s" for mb, gbs in bandwidth.items()))
-    print(f"{'algo':<10} {'shape':<12} {'option':<13} {'matmuls':>8} {'seq ms':>7} "
-          f"{'warm ms':>8} {'max upd/s':>10} {'max /f32':>9} {'update ms':>10} {'upd/s':>7} "
-          f"{'/f32':>7} {'matmul share':>12}")
+    print(f"{'algo':<10} {'shape':<12} {'traced':<14} {'matmuls':>8} {'all ms':>7} "
+          f"{'solid ms':>9} {'warm ms':>8} {'max upd/s':>10} {'max /f32':>9} {'option':<13} "
+          f"{'update ms':>10} {'upd/s':>7} {'/f32':>7}")
     for r in rows:
         gflops = r["gflop_per_update"]
-        r["max_updates_per_s"] = 1e3 / r["matmul_floor_ms"]
-        r["max_ratio_to_f32_matmul"] = gflops / (r["matmul_floor_ms"] / 1e3) / rate32
+        r["max_updates_per_s"] = 1e3 / r["solid_matmul_floor_ms"]
+        r["max_ratio_to_f32_matmul"] = gflops / (r["solid_matmul_floor_ms"] / 1e3) / rate32
         r["ratio_to_f32_matmul"] = gflops / (r["update_ms"] / 1e3) / rate32
-        print(f"{r['algo']:<10} {r['shape']:<12} {r['option']:<13} {r['matmul_calls']:>8} "
-              f"{r['matmul_floor_ms']:>7.1f} {r['matmul_warm_floor_ms']:>8.1f} "
-              f"{r['max_updates_per_s']:>10.1f} {r['max_ratio_to_f32_matmul']:>9.1%} "
-              f"{r['update_ms']:>10.1f} {1e3 / r['update_ms']:>7.1f} "
-              f"{r['ratio_to_f32_matmul']:>7.1%} {r['matmul_share_of_update']:>12.1%}")
-    print("seq: the update's matmuls replayed in order (its floor: max upd/s, max /f32); "
-          "warm: the sum of each one timed alone, operands hot in cache")
+        print(f"{r['algo']:<10} {r['shape']:<12} {r['traced']:<14} "
+              f"{r['solid_matmul_calls']:>3}/{r['matmul_calls']:<4} "
+              f"{r['matmul_floor_ms']:>7.1f} {r['solid_matmul_floor_ms']:>9.1f} "
+              f"{r['solid_matmul_warm_ms']:>8.1f} {r['max_updates_per_s']:>10.1f} "
+              f"{r['max_ratio_to_f32_matmul']:>9.1%} {r['option']:<13} {r['update_ms']:>10.1f} "
+              f"{1e3 / r['update_ms']:>7.1f} {r['ratio_to_f32_matmul']:>7.1%}")
+    print("matmuls: solid / all (solid: no dimension of size 1). all, solid: the update's "
+          "matmuls replayed in order, fastest of repeats; max upd/s and max /f32 from solid. "
+          "warm: each solid matmul timed alone, operands hot in cache, summed. update: median.")
     if args.json:
         Path(args.json).write_text(json.dumps({
             "matmul_gflops_f32": rate32, "matmul_gflops_bf16": rate16,
             "copy_gbs": bandwidth, "threads": torch.get_num_threads(), "rows": rows,
+            "seconds": args.seconds, "torch": torch.__version__,
             "machine": machine_info("cpu"), "command": " ".join(sys.argv)}, indent=2))
 
 
