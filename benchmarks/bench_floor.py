@@ -27,17 +27,15 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
 sys.path.insert(0, str(Path(__file__).parent))
-from bench_updates import OPTIONS, SHAPES, attach_data_set, make_batch  # noqa: E402
-from common import count_flops, matmul_rate, time_per_call  # noqa: E402
+from bench_updates import OPTIONS, build_case  # noqa: E402
+from common import count_flops, matmul_rate, min_time, time_per_call  # noqa: E402
 
-from pebl import algos  # noqa: E402
 from pebl.provenance import machine_info  # noqa: E402
 
 aten = torch.ops.aten
@@ -89,18 +87,6 @@ def materialise(x, storages: dict):
     return x
 
 
-def min_time(fn, seconds: float, warmup: int = 2) -> float:
-    """Fastest of repeated calls of ``fn`` over ``seconds`` (a floor wants the best case)."""
-    for _ in range(warmup):
-        fn()
-    best, end, n = float("inf"), time.perf_counter() + seconds, 0
-    while time.perf_counter() < end or n < 3:
-        t = time.perf_counter()
-        fn()
-        best, n = min(best, time.perf_counter() - t), n + 1
-    return best
-
-
 def degenerate(f, args: list) -> bool:
     """A matmul with a dimension of size 1 (an output layer's [.., 256] x [256, 1], its
     gradient's outer product): a reduction or broadcast, which a compiler may fold into its
@@ -122,14 +108,7 @@ def copy_bandwidth(megabytes: int, seconds: float = 0.5) -> float:
 
 def floor_case(name: str, shape: str, overrides: dict, option: str, seconds: float,
                show_calls: bool = False) -> dict:
-    _, config_cls, _ = algos.lookup(name)
-    config = config_cls(**overrides)
-    torch.manual_seed(0)
-    obs_shape, actions = SHAPES[shape]
-    algo = algos.build(name, obs_shape, actions, config)
-    batch = make_batch(shape, getattr(config, "heads", 0), "cpu")
-    if overrides.get("prior_torso") == "frozen":
-        attach_data_set(algo, batch, shape)
+    algo, batch = build_case(name, shape, overrides)
     flops = count_flops(lambda: algo.update(batch))  # the eager float32 update's FLOPs
     eager = OPTIONS["bf16" if "bf16" in option else "float32"]
     algo.set_speed(eager)

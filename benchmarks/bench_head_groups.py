@@ -3,11 +3,11 @@
     OMP_NUM_THREADS=1 python benchmarks/bench_head_groups.py     # threads from OMP_NUM_THREADS
 
 30 heads (PEBL SAC's 2 critics x 15) and their priors, 6 -> 256 -> 256 -> 1 with ELU, batch 256,
-under ``torch.no_grad`` (as the target critics run): the whole ensemble as one batched matmul
-per layer, against the same maths one group of 2 or 5 heads at a time (a group's activations
-and weights fit the 2 MB L2), eager and compiled, float32 and bf16 autocast. Prints median /
-min ms over 30 interleaved rounds, and any output difference above 1e-4 against the eager
-full evaluation (the compiled bf16 ones differ by bf16 rounding).
+under ``torch.no_grad`` (as the target critics run): the project's ``RandomizedPriorEnsemble``
+(one batched matmul per layer for all heads), against the same weights and maths one group of
+2 or 5 heads at a time (a group's activations and weights fit the 2 MB L2), eager and compiled,
+float32 and bf16 autocast. Prints median / min ms over 30 interleaved rounds, and any output
+difference above 1e-4 against the eager full evaluation (bf16 ones differ by bf16 rounding).
 """
 
 from __future__ import annotations
@@ -16,39 +16,44 @@ import os
 import time
 
 import torch
-import torch.nn.functional as F
+from torch import nn
+
+from pebl.nets.ensemble import EnsembleLinear, EnsembleMLP, RandomizedPriorEnsemble
+from pebl.speed import in_float32
 
 torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
 HEADS, BATCH = 30, 256
-
-
-def layer(i: int, o: int) -> tuple[torch.Tensor, torch.Tensor]:
-    return torch.randn(HEADS, i, o) * 0.05, torch.randn(HEADS, 1, o) * 0.05
-
-
-TRAINABLE = [layer(6, 256), layer(256, 256), layer(256, 1)]
-PRIOR = [layer(6, 256), layer(256, 256), layer(256, 1)]
-
-
-def mlp(weights, h: torch.Tensor, heads: slice) -> torch.Tensor:
-    for j, (w, b) in enumerate(weights):
-        h = torch.bmm(h, w[heads]) + b[heads]
-        if j < len(weights) - 1:
-            h = F.elu(h)
-    return h
+torch.manual_seed(0)
+# The project's block, as PEBL SAC's critics build it: 30 heads + priors, 6 -> 256 -> 256 -> 1.
+ENSEMBLE = RandomizedPriorEnsemble(HEADS, 6, (256, 256), 1, beta=10.0, activation=nn.ELU)
 
 
 def full(x: torch.Tensor) -> torch.Tensor:
-    h = x.unsqueeze(0).expand(HEADS, -1, -1)
-    return mlp(TRAINABLE, h, slice(None)) + 10 * mlp(PRIOR, h, slice(None))
+    return ENSEMBLE(x)
+
+
+def mlp_slice(mlp: EnsembleMLP, x: torch.Tensor, heads: slice) -> torch.Tensor:
+    """``mlp``'s heads ``heads`` only: the maths of ``EnsembleLinear`` on a slice of its
+    weights (output layer in float32 under bf16 autocast, as there)."""
+    h = x.unsqueeze(0).expand(heads.stop - heads.start, -1, -1)
+    for layer in mlp.net:
+        if isinstance(layer, EnsembleLinear):
+            w, b = layer.weight[heads], layer.bias[heads]
+            if layer.float32_output:
+                h = in_float32(lambda v, w=w, b=b: torch.bmm(v, w) + b, h)
+            else:
+                h = torch.bmm(h, w) + b
+        else:
+            h = layer(h)
+    return h
 
 
 def grouped(x: torch.Tensor, group: int) -> torch.Tensor:
     outs = []
     for start in range(0, HEADS, group):
         heads = slice(start, min(start + group, HEADS))
-        h = x.unsqueeze(0).expand(heads.stop - start, -1, -1)
-        outs.append(mlp(TRAINABLE, h, heads) + 10 * mlp(PRIOR, h, heads))
+        outs.append(mlp_slice(ENSEMBLE.trainable, x, heads)
+                    + ENSEMBLE.beta * mlp_slice(ENSEMBLE.prior, x, heads))
     return torch.cat(outs)
 
 

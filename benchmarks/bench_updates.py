@@ -81,8 +81,9 @@ def attach_data_set(algo, batch: Batch, shape: str, n: int = 50_000) -> None:
     algo.update(batch)  # builds the table
 
 
-def bench(name: str, shape: str, overrides: dict, option: str, seconds: float,
-          device: str) -> dict:
+def build_case(name: str, shape: str, overrides: dict, device: str = "cpu") -> tuple:
+    """The algorithm (seed 0, eager float32) and its fixed batch for one benchmark case; the
+    frozen-prior variant gets its data set and prior table attached."""
     _, config_cls, _ = algos.lookup(name)
     config = config_cls(**overrides)
     torch.manual_seed(0)
@@ -91,6 +92,12 @@ def bench(name: str, shape: str, overrides: dict, option: str, seconds: float,
     batch = make_batch(shape, getattr(config, "heads", 0), device)
     if overrides.get("prior_torso") == "frozen":
         attach_data_set(algo, batch, shape)
+    return algo, batch
+
+
+def bench(name: str, shape: str, overrides: dict, option: str, seconds: float,
+          device: str) -> dict:
+    algo, batch = build_case(name, shape, overrides, device)
     flops = count_flops(lambda: algo.update(batch))  # eager float32: the algorithm's FLOPs
     algo.set_speed(OPTIONS[option])
     sec = time_per_call(lambda: algo.update(batch), seconds=seconds, device=device)

@@ -14,17 +14,28 @@ def matmul_rate(dtype: torch.dtype = torch.float32, n: int = 1024, seconds: floa
     """Measured dense matmul rate in GFLOP/s (n x n by n x n, best of repeated timings)."""
     a = torch.randn(n, n, dtype=dtype, device=device)
     b = torch.randn(n, n, dtype=dtype, device=device)
-    for _ in range(3):
-        a @ b
-    best, end = float("inf"), time.perf_counter() + seconds
-    while time.perf_counter() < end:
-        t = time.perf_counter()
+
+    def four() -> None:
         for _ in range(4):
             a @ b
+
+    return 2 * n**3 / (min_time(four, seconds, warmup=1, device=device) / 4) / 1e9
+
+
+def min_time(fn: Callable[[], object], seconds: float, warmup: int = 2,
+             device: str = "cpu") -> float:
+    """Fastest of repeated calls of ``fn`` (at least 3) over ``seconds``: for rates and floors,
+    which want the best case."""
+    for _ in range(warmup):
+        fn()
+    best, end, n = float("inf"), time.perf_counter() + seconds, 0
+    while time.perf_counter() < end or n < 3:
+        t = time.perf_counter()
+        fn()
         if device.startswith("cuda"):
             torch.cuda.synchronize()
-        best = min(best, (time.perf_counter() - t) / 4)
-    return 2 * n**3 / best / 1e9
+        best, n = min(best, time.perf_counter() - t), n + 1
+    return best
 
 
 def count_flops(fn: Callable[[], object]) -> int:

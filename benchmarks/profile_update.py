@@ -18,9 +18,7 @@ import torch
 from torch.profiler import ProfilerActivity, profile
 
 sys.path.insert(0, str(Path(__file__).parent))
-from bench_updates import OPTIONS, SHAPES, attach_data_set, make_batch  # noqa: E402
-
-from pebl import algos  # noqa: E402
+from bench_updates import OPTIONS, SHAPES, build_case  # noqa: E402
 
 
 def main() -> None:
@@ -40,14 +38,7 @@ def main() -> None:
     for item in args.set:
         key, value = item.split("=", 1)
         overrides[key] = int(value) if value.isdigit() else value
-    _, config_cls, _ = algos.lookup(args.algo)
-    config = config_cls(**overrides)
-    torch.manual_seed(0)
-    obs_shape, actions = SHAPES[args.shape]
-    algo = algos.build(args.algo, obs_shape, actions, config)
-    batch = make_batch(args.shape, getattr(config, "heads", 0), "cpu")
-    if overrides.get("prior_torso") == "frozen":
-        attach_data_set(algo, batch, args.shape)
+    algo, batch = build_case(args.algo, args.shape, overrides)
     algo.set_speed(OPTIONS[args.option])
     for _ in range(5):  # compilation and warm-up outside the profile
         algo.update(batch)
