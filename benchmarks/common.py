@@ -2,11 +2,18 @@
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
+
+from pebl.speed import keep_freed_memory
+
+# Benchmarks measure what training does: pebl.train keeps freed memory in the heap
+# (pebl.speed.keep_freed_memory). PEBL_DEFAULT_MALLOC=1 measures glibc's default instead.
+ALLOCATOR_TUNED = os.environ.get("PEBL_DEFAULT_MALLOC") != "1" and keep_freed_memory()
 
 
 def matmul_rate(dtype: torch.dtype = torch.float32, n: int = 1024, seconds: float = 1.0,

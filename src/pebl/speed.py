@@ -17,6 +17,7 @@ each option moves one update's numbers from the float32 eager reference, and
 
 from __future__ import annotations
 
+import ctypes
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -37,6 +38,34 @@ class SpeedOptions:
     def __post_init__(self) -> None:
         if self.precision not in PRECISIONS:
             raise PeblError(f"unknown precision {self.precision!r}; valid: {', '.join(PRECISIONS)}")
+
+
+# glibc's mallopt parameters (malloc.h)
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_allocator_tuned = False
+
+
+def keep_freed_memory() -> bool:
+    """Let glibc's malloc keep freed blocks below 256 MB for reuse instead of handing them back.
+
+    An update allocates and frees tens of 4-8 MB tensors (activations, gradients). By default
+    glibc serves such blocks with mmap and returns them with munmap, so every update faults
+    its memory in again page by page: ~22 000 page faults and ~40 ms of kernel time per eager
+    float32 PEBL SAC update on the project's machine, ~20 % of the update
+    (``results/speed/README.md``). Raising the mmap and trim thresholds keeps the pages. It
+    changes no number, only where memory comes from; the process's resident memory stays at
+    its peak. Process-wide and idempotent; a no-op (returns False) where glibc is absent."""
+    global _allocator_tuned
+    if _allocator_tuned:
+        return True
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        ok = libc.mallopt(_M_MMAP_THRESHOLD, 256 << 20) == 1
+        ok = libc.mallopt(_M_TRIM_THRESHOLD, 1 << 30) == 1 and ok
+    except (OSError, AttributeError):
+        return False
+    _allocator_tuned = ok
+    return ok
 
 
 def in_float32(forward: Callable[[Tensor], Tensor], x: Tensor) -> Tensor:

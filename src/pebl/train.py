@@ -32,7 +32,7 @@ from pebl.errors import PeblError
 from pebl.evaluate import evaluate
 from pebl.io import atomic_path, load_torch, save_torch, write_json
 from pebl.provenance import command_line, machine_info, package_versions
-from pebl.speed import SpeedOptions
+from pebl.speed import SpeedOptions, keep_freed_memory
 
 CHECKPOINT_FORMAT = "pebl-checkpoint-v1"
 
@@ -200,6 +200,7 @@ def train(
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise PeblError("device cuda requested but CUDA is not available")
     speed = SpeedOptions(cfg.compile, cfg.precision)
+    keep_freed_memory()
     torch.manual_seed(cfg.seed)
     algo = algos.build(algo_name, obs_shape, n_actions, algo_config, device=device)
     algo.set_speed(speed)

@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from pebl.algos.base import Algorithm, clip_and_step
+from pebl.algos.base import Algorithm, adam, clip_and_step
 from pebl.data import Batch
 from pebl.nets.qnets import QNetwork
 
@@ -39,7 +39,7 @@ class BC(Algorithm):
         self.device = torch.device(device)
         self.policy = QNetwork(obs_shape, n_actions, cfg.hidden).to(self.device)
         self.params = list(self.policy.parameters())
-        self.opt = torch.optim.Adam(self.params, lr=cfg.learning_rate)
+        self.opt = adam(self.params, lr=cfg.learning_rate)
         self.checkpointed = {"policy": self.policy, "opt": self.opt}
 
     def update(self, batch: Batch) -> dict[str, Tensor]:

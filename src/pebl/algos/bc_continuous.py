@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from pebl.algos.base import Algorithm
+from pebl.algos.base import Algorithm, adam
 from pebl.data import Batch
 from pebl.errors import PeblError
 from pebl.nets.policies import (
@@ -70,7 +70,7 @@ class GaussianBC(Algorithm):
             cfg.log_std_min, cfg.log_std_max,
         ).to(self.device)
         self.params = list(self.actor.parameters())
-        self.opt = torch.optim.Adam(self.params, lr=cfg.learning_rate)
+        self.opt = adam(self.params, lr=cfg.learning_rate)
         self.checkpointed = {"actor": self.actor, "opt": self.opt}
 
     def update(self, batch: Batch) -> dict[str, Tensor]:

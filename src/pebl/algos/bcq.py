@@ -41,7 +41,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from pebl.algos.base import Algorithm, ValueEstimate
+from pebl.algos.base import Algorithm, ValueEstimate, adam
 from pebl.data import Batch
 from pebl.nets.policies import (
     VAE,
@@ -104,9 +104,9 @@ class BCQ(Algorithm):
         self.vae_params = list(self.vae.parameters())
         self.actor_params = list(self.actor.parameters())
         self.critic_params = self.critic.trainable_parameters()
-        self.vae_opt = torch.optim.Adam(self.vae_params, lr=cfg.vae_learning_rate)
-        self.actor_opt = torch.optim.Adam(self.actor_params, lr=cfg.actor_learning_rate)
-        self.critic_opt = torch.optim.Adam(self.critic_params, lr=cfg.critic_learning_rate)
+        self.vae_opt = adam(self.vae_params, lr=cfg.vae_learning_rate)
+        self.actor_opt = adam(self.actor_params, lr=cfg.actor_learning_rate)
+        self.critic_opt = adam(self.critic_params, lr=cfg.critic_learning_rate)
         self.rng = RandomStream(dev)
         self.checkpointed = {
             "vae": self.vae, "actor": self.actor, "critic": self.critic,

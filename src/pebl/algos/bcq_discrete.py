@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from pebl.algos.base import Algorithm, ValueEstimate, clip_and_step, hard_update, huber
+from pebl.algos.base import Algorithm, ValueEstimate, adam, clip_and_step, hard_update, huber
 from pebl.data import Batch
 from pebl.nets.qnets import mlp
 from pebl.nets.torso import MinAtarTorso
@@ -73,7 +73,7 @@ class DiscreteBCQ(Algorithm):
         self.net = BCQNetwork(obs_shape, n_actions, cfg.hidden).to(self.device)
         self.net_target = copy.deepcopy(self.net).requires_grad_(False)
         self.params = list(self.net.parameters())
-        self.opt = torch.optim.Adam(self.params, lr=cfg.learning_rate)
+        self.opt = adam(self.params, lr=cfg.learning_rate)
         self.updates = torch.zeros((), dtype=torch.long)
         self.checkpointed = {
             "net": self.net, "net_target": self.net_target, "opt": self.opt,

@@ -44,6 +44,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from pebl.algos.base import adam
 from pebl.algos.sac import SAC, SACConfig
 from pebl.data import Batch
 from pebl.nets.policies import (
@@ -94,7 +95,7 @@ class CQL(SAC):
     ) -> None:
         super().__init__(obs_shape, act_dim, config, device)
         self.alpha_prime = LogScalar(1.0).to(self.device)
-        self.alpha_prime_opt = torch.optim.Adam(
+        self.alpha_prime_opt = adam(
             self.alpha_prime.parameters(), lr=config.alpha_prime_learning_rate
         )
         # A CPU counter: reading it (for bc_steps) never waits for the GPU.

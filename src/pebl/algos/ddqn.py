@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from pebl.algos.base import Algorithm, ValueEstimate, clip_and_step, hard_update, huber
+from pebl.algos.base import Algorithm, ValueEstimate, adam, clip_and_step, hard_update, huber
 from pebl.data import Batch
 from pebl.nets.qnets import QNetwork
 
@@ -44,7 +44,7 @@ class DDQN(Algorithm):
         self.q = QNetwork(obs_shape, n_actions, cfg.hidden).to(self.device)
         self.q_target = copy.deepcopy(self.q).requires_grad_(False)
         self.params = list(self.q.parameters())
-        self.opt = torch.optim.Adam(self.params, lr=cfg.learning_rate)
+        self.opt = adam(self.params, lr=cfg.learning_rate)
         self.updates = torch.zeros((), dtype=torch.long)
         self.checkpointed = {
             "q": self.q, "q_target": self.q_target, "opt": self.opt, "updates": self.updates

@@ -28,6 +28,7 @@ from torch import Tensor
 from pebl.algos.base import (
     Algorithm,
     ValueEstimate,
+    adam,
     clip_and_step,
     hard_update,
     huber,
@@ -92,10 +93,10 @@ class PeblDDQN(Algorithm):
         self.q.to(self.device)
         self.q_target = copy.deepcopy(self.q).requires_grad_(False)
         self.params = self.q.trainable_parameters()
-        self.opt = torch.optim.Adam(self.params, lr=cfg.learning_rate)
+        self.opt = adam(self.params, lr=cfg.learning_rate)
         c_pi = torch.tensor(float(cfg.c_pi), device=self.device)
         self.log_c_pi = c_pi.log().requires_grad_(cfg.auto_c_pi)
-        self.c_pi_opt = torch.optim.Adam([self.log_c_pi], lr=cfg.c_pi_learning_rate)
+        self.c_pi_opt = adam([self.log_c_pi], lr=cfg.c_pi_learning_rate)
         self.updates = torch.zeros((), dtype=torch.long)
         # Frozen prior torso: beta * p_k on the data set's s and s', [H, N, A] each.
         self._data: Transitions | None = None

@@ -39,7 +39,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from pebl.algos.base import ValueEstimate, masked_ensemble_loss
+from pebl.algos.base import ValueEstimate, adam, masked_ensemble_loss
 from pebl.algos.sac import SAC, TD_LOSSES, SACConfig
 from pebl.data import Batch
 from pebl.errors import PeblError
@@ -89,7 +89,7 @@ class PeblSAC(SAC):
         super().__init__(obs_shape, act_dim, config, device)
         self.mask_heads, self.mask_prob = config.heads, config.mask_prob
         self.c_pi = LogScalar(config.c_pi).to(self.device)
-        self.c_pi_opt = torch.optim.Adam(self.c_pi.parameters(), lr=config.c_pi_learning_rate)
+        self.c_pi_opt = adam(self.c_pi.parameters(), lr=config.c_pi_learning_rate)
         self.checkpointed.update({"c_pi": self.c_pi, "c_pi_opt": self.c_pi_opt})
 
     def build_critic(self) -> CriticEnsemble:

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from pebl.algos.base import Algorithm, ValueEstimate, clip_and_step, huber
+from pebl.algos.base import Algorithm, ValueEstimate, adam, clip_and_step, huber
 from pebl.data import Batch
 from pebl.errors import PeblError
 from pebl.nets.policies import (
@@ -105,10 +105,10 @@ class SAC(Algorithm):
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.actor_params = list(self.actor.parameters())
         self.critic_params = self.critic.trainable_parameters()
-        self.actor_opt = torch.optim.Adam(self.actor_params, lr=cfg.actor_learning_rate)
-        self.critic_opt = torch.optim.Adam(self.critic_params, lr=cfg.critic_learning_rate)
+        self.actor_opt = adam(self.actor_params, lr=cfg.actor_learning_rate)
+        self.critic_opt = adam(self.critic_params, lr=cfg.critic_learning_rate)
         self.alpha = LogScalar(cfg.alpha).to(self.device)
-        self.alpha_opt = torch.optim.Adam(self.alpha.parameters(), lr=cfg.alpha_learning_rate)
+        self.alpha_opt = adam(self.alpha.parameters(), lr=cfg.alpha_learning_rate)
         self.rng = RandomStream(self.device)
         self.checkpointed = {
             "actor": self.actor, "critic": self.critic, "critic_target": self.critic_target,

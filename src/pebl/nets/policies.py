@@ -294,9 +294,12 @@ def optimize(
 
 @torch.no_grad()
 def polyak_update(target: Iterable[Tensor], source: Iterable[Tensor], tau: float) -> None:
-    """``theta' <- (1 - tau) theta' + tau theta`` for matching parameter lists."""
-    for t, s in zip(target, source, strict=True):
-        t.lerp_(s, tau)
+    """``theta' <- (1 - tau) theta' + tau theta`` for matching parameter lists (one foreach
+    call: bit-identical to a ``lerp_`` per tensor)."""
+    target, source = list(target), list(source)
+    if len(target) != len(source):
+        raise ValueError(f"polyak_update: {len(target)} target tensors, {len(source)} sources")
+    torch._foreach_lerp_(target, source, tau)
 
 
 class RandomStream:
