@@ -64,17 +64,26 @@ def make_batch(shape: str, heads: int, device: str) -> Batch:
 
 
 def attach_data_set(algo, batch: Batch, shape: str, n: int = 50_000) -> None:
-    """A MinAtar-sized data set (50k transitions) holding the batch's rows at random
-    positions, attached to the algorithm: PEBL DDQN with ``prior_torso=frozen`` gathers its
-    priors from a table over it (built here, before timing) instead of evaluating them."""
-    obs_shape, _ = SHAPES[shape]
+    """A 50k-transition data set holding the batch's rows at random positions, attached to the
+    algorithm: PEBL DDQN with ``prior_torso=frozen`` and PEBL SAC with ``cache_data_priors``
+    gather their priors from a table over it (built here, before timing) instead of
+    evaluating them."""
+    obs_shape, actions = SHAPES[shape]
     g = torch.Generator().manual_seed(1)
-    index = torch.randperm(n, generator=g)[:BATCH].to(batch.obs.device)
-    obs = torch.rand(n, *obs_shape, generator=g).to(batch.obs.device) > 0.8
-    next_obs = torch.rand(n, *obs_shape, generator=g).to(batch.obs.device) > 0.8
+    dev = batch.obs.device
+    index = torch.randperm(n, generator=g)[:BATCH].to(dev)
+    if len(obs_shape) == 3:  # MinAtar
+        obs = torch.rand(n, *obs_shape, generator=g).to(dev) > 0.8
+        next_obs = torch.rand(n, *obs_shape, generator=g).to(dev) > 0.8
+        act = torch.zeros(n, dtype=torch.long, device=dev)
+    else:
+        obs = torch.randn(n, *obs_shape, generator=g).to(dev)
+        next_obs = torch.randn(n, *obs_shape, generator=g).to(dev)
+        act = (torch.rand(n, actions, generator=g) * 2 - 1).to(dev)
+        act[index] = batch.action
     obs[index], next_obs[index] = batch.obs, batch.next_obs
-    data = Transitions(observations=obs, actions=torch.zeros(n, dtype=torch.long),
-                       rewards=torch.zeros(n), terminals=torch.zeros(n, dtype=torch.bool),
+    data = Transitions(observations=obs, actions=act, rewards=torch.zeros(n),
+                       terminals=torch.zeros(n, dtype=torch.bool),
                        timeouts=torch.zeros(n, dtype=torch.bool), next_observations=next_obs)
     batch.index = index
     algo.attach_data(data)
@@ -90,7 +99,7 @@ def build_case(name: str, shape: str, overrides: dict, device: str = "cpu") -> t
     obs_shape, actions = SHAPES[shape]
     algo = algos.build(name, obs_shape, actions, config, device=device)
     batch = make_batch(shape, getattr(config, "heads", 0), device)
-    if overrides.get("prior_torso") == "frozen":
+    if overrides.get("prior_torso") == "frozen" or overrides.get("cache_data_priors"):
         attach_data_set(algo, batch, shape)
     return algo, batch
 
@@ -125,6 +134,8 @@ def main() -> None:
                            ("ddqn", "breakout", {}),
                            ("bcq", "breakout", {}), ("bc", "breakout", {}),
                            ("pebl_sac", "maze2d", {"heads": 15}),
+                           ("pebl_sac", "maze2d", {"heads": 15, "cache_data_priors": True}),
+                           ("pebl_sac", "maze2d", {"heads": 15, "activation": "relu"}),
                            ("pebl_sac", "halfcheetah", {"heads": 15}), ("sac", "maze2d", {}),
                            ("cql", "maze2d", {}), ("bcq_vae", "maze2d", {})]:
         opts = options if name in ACCELERATED else [x for x in options if x == "float32"]

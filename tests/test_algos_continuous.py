@@ -412,3 +412,39 @@ def test_bcq_deterministic_action_does_not_depend_on_batch_position():
     alone = algo.act(s)
     in_batch = algo.act(torch.cat([torch.randn(3, 4), s]))[-1:]
     torch.testing.assert_close(alone, in_batch)
+
+
+def test_pebl_sac_data_prior_cache_matches_the_online_priors():
+    """cache_data_priors: the priors at the data's (s, a) come from a table built once; the
+    updates are those of the priors run on each batch (and it is rebuilt after a load)."""
+    from pebl.data import Sampler, Transitions
+
+    g = torch.Generator().manual_seed(6)
+    n = 40
+    data = Transitions(
+        observations=torch.randn(n, *OBS, generator=g),
+        actions=torch.rand(n, ACT, generator=g) * 2 - 1,
+        rewards=torch.rand(n, generator=g),
+        terminals=torch.rand(n, generator=g) > 0.9,
+        timeouts=torch.zeros(n, dtype=torch.bool),
+        next_observations=torch.randn(n, *OBS, generator=g),
+    )
+    masks = torch.rand(n, 3, generator=g) > 0.2
+    cached = build("pebl_sac", seed=3, cache_data_priors=True)
+    online = build("pebl_sac", seed=3)
+    assert online.data_priors(torch.arange(4)) is None  # option off: the update runs them
+    cached.attach_data(data)
+    sampler = Sampler(data, 8, seed=0, masks=masks)
+    for _ in range(3):
+        batch = sampler.sample()
+        prior = cached.data_priors(batch.index)
+        x = torch.cat([batch.obs, batch.action], dim=-1)
+        torch.testing.assert_close(prior, cached.critic.net.prior(x)[..., 0])
+        m_cached = cached.update(batch)
+        batch.index = None  # the same batch without the table
+        m_online = online.update(batch)
+        torch.testing.assert_close(m_cached["critic_loss"], m_online["critic_loss"])
+    for a, b in zip(cached.critic_params, online.critic_params, strict=True):
+        torch.testing.assert_close(a, b)
+    cached.load_state_dict(online.state_dict())
+    assert cached._prior_table is None  # rebuilt from the loaded priors

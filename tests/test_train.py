@@ -138,6 +138,13 @@ def test_more_final_episodes_reevaluate_the_saved_policy_without_training(
     old = {**current, "train_config": {**current["train_config"], "eval_episodes": 50}}
     assert same_identity(old, current)
     assert not same_identity({**old, "algo": "ddqn"}, current)
+    # a run stored before an algorithm config field existed matches that field's default only
+    cfg = current["config"]
+    key = next(iter(cfg))
+    older = {**current, "config": {k: v for k, v in cfg.items() if k != key}}
+    assert not same_identity(older, current)
+    assert same_identity(older, current, {key: cfg[key]})
+    assert not same_identity(older, {**current, "config": {**cfg, key: "other"}}, {key: cfg[key]})
 
 
 def test_same_seed_same_numbers(tiny_dataset_file, tmp_path):

@@ -72,13 +72,21 @@ def run_identity_config(cfg: TrainConfig) -> dict[str, Any]:
     }
 
 
-def same_identity(stored: dict | None, current: dict) -> bool:
+def same_identity(
+    stored: dict | None, current: dict, config_defaults: dict[str, Any] | None = None
+) -> bool:
     """Whether a stored run identity is this run's; settings later moved out of the identity
-    (``_NOT_IN_IDENTITY``) are ignored in identities written before the move."""
+    (``_NOT_IN_IDENTITY``) are ignored in identities written before the move, and algorithm
+    config fields added since (absent from the stored config) count as their defaults
+    (``config_defaults``: the config class's defaults, ``to_dict``-ed)."""
     if not isinstance(stored, dict) or not isinstance(stored.get("train_config"), dict):
         return False
     tc = {k: v for k, v in stored["train_config"].items() if k not in _NOT_IN_IDENTITY}
-    return {**stored, "train_config": tc} == current
+    stored = {**stored, "train_config": tc}
+    if config_defaults and isinstance(stored.get("config"), dict):
+        added = {k: v for k, v in config_defaults.items() if k not in stored["config"]}
+        stored["config"] = {**added, **stored["config"]}
+    return stored == current
 
 
 def fingerprint(data: Transitions) -> str:
@@ -178,6 +186,7 @@ def train(
     run_dir = Path(run_dir)
     result_path = run_dir / "result.json"
     ckpt_path = run_dir / "checkpoint.pt"
+    config_defaults = to_dict(type(algo_config)())
     identity = {
         "algo": algo_name,
         "config": to_dict(algo_config),
@@ -187,7 +196,7 @@ def train(
     }
     if result_path.exists():
         stored = json.loads(result_path.read_text())
-        if same_identity(stored.get("identity"), identity):
+        if same_identity(stored.get("identity"), identity, config_defaults):
             if stored.get("episodes") != cfg.eval_episodes:
                 stored = _reevaluate(stored, run_dir / "policy.pt", cfg)
                 write_json(result_path, stored)
@@ -215,7 +224,7 @@ def train(
         ck = load_torch(ckpt_path)
         if ck.get("format") != CHECKPOINT_FORMAT:
             raise PeblError(f"checkpoint {ckpt_path}: not a pebl training checkpoint")
-        if not same_identity(json.loads(ck["identity_json"]), identity):
+        if not same_identity(json.loads(ck["identity_json"]), identity, config_defaults):
             raise PeblError(f"{run_dir} holds a run with other settings; use a new --run-dir")
         try:
             algo.load_state_dict(ck["algorithm"])

@@ -35,13 +35,14 @@ Randomness: the algorithm's own checkpointed generator (``nets.policies.RandomSt
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import Tensor
 
 from pebl.algos.base import ValueEstimate, adam, masked_ensemble_loss
 from pebl.algos.sac import SAC, TD_LOSSES, SACConfig
-from pebl.data import Batch
+from pebl.data import Batch, Transitions
 from pebl.errors import PeblError
 from pebl.nets.ensemble import ensemble_mean_std
 from pebl.nets.policies import (
@@ -65,6 +66,11 @@ class PeblSACConfig(SACConfig):
     c_pi: float = 1.0  # pessimism of the actor (initial value when auto-tuned)
     auto_c_pi: bool = True  # dual gradient descent on C_pi
     c_pi_learning_rate: float = 3e-4
+    # The priors' values at the data set's (s, a) are constants: compute them once per data
+    # set (float32, 4 bytes x 2H per transition) and gather them per batch instead of running
+    # the priors on (s, a) at every step. The same function; rounding may differ in the last
+    # bit (another batch size). Off by default (the reference computes them every step).
+    cache_data_priors: bool = False
 
 
 def per_head_min(q: Tensor) -> Tensor:
@@ -91,6 +97,26 @@ class PeblSAC(SAC):
         self.c_pi = LogScalar(config.c_pi).to(self.device)
         self.c_pi_opt = adam(self.c_pi.parameters(), lr=config.c_pi_learning_rate)
         self.checkpointed.update({"c_pi": self.c_pi, "c_pi_opt": self.c_pi_opt})
+        self._data: Transitions | None = None
+        self._prior_table: Tensor | None = None  # [2H, N]: the priors at the data's (s, a)
+
+    def attach_data(self, data: Transitions) -> None:
+        self._data, self._prior_table = data, None
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        self._prior_table = None  # the priors may have changed: recompute from the data
+
+    def data_priors(self, index: Tensor | None) -> Tensor | None:
+        """The critics' frozen priors at the batch's (s, a) ``[2H, B]``, from the table of the
+        attached data set (``cache_data_priors``); None where not cached (option off, no data
+        attached, a hand-made batch): then the update runs the priors itself."""
+        if not self.config.cache_data_priors or self._data is None or index is None:
+            return None
+        if self._prior_table is None:
+            self._prior_table = self.critic.prior_table(
+                flat_obs(self._data.observations), self._data.actions.to(torch.float32))
+        return self._prior_table[:, index]
 
     def build_critic(self) -> CriticEnsemble:
         cfg = self.config
@@ -119,7 +145,7 @@ class PeblSAC(SAC):
         obs, next_obs = flat_obs(batch.obs), flat_obs(batch.next_obs)
         noise = self.rng.normal(2 * obs.shape[0], 1, self.act_dim)
         log_pi, next_log_pi, q_data, m_pi, m_next = self.fast(self.forward_terms)(
-            obs, batch.action, next_obs, noise
+            obs, batch.action, next_obs, noise, self.data_priors(batch.index)
         )
         mu_pi, sigma_pi = ensemble_mean_std(m_pi)
         with torch.no_grad():

@@ -171,19 +171,21 @@ class SAC(Algorithm):
     # --- the step --------------------------------------------------------------------------
 
     def forward_terms(
-        self, obs: Tensor, action: Tensor, next_obs: Tensor, noise: Tensor
+        self, obs: Tensor, action: Tensor, next_obs: Tensor, noise: Tensor,
+        prior_data: Tensor | None = None,
     ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
         """Every network evaluation of one step (no random draws, no optimizer: compilable).
 
         Returns log pi(a~|s), log pi(a'|s'), Q(s, a) ``[2, H, B]`` with its graph to the critics'
         weights, the per-head minimum over the two critics m(s, a~) ``[H, B]`` with its graph
         to the actor only (critic weights detached), and the target critics' m'(s', a')
-        ``[H, B]`` without graph. (SAC: H = 1; PEBL SAC: the ensemble's H.)
+        ``[H, B]`` without graph. (SAC: H = 1; PEBL SAC: the ensemble's H.) ``prior_data``:
+        the critics' frozen priors at (s, a) ``[2H, B]`` when known (PEBL SAC's cache).
         """
         pi, log_pi, next_pi, next_log_pi = (
             t[:, 0] for t in policy_samples_from_noise(self.actor, noise, obs, next_obs)
         )
-        q_data = self.critic(obs, action)
+        q_data = self.critic(obs, action, prior_values=prior_data)
         m_pi = self.critic(obs, pi, detach_weights=True).min(0).values
         with torch.no_grad():
             m_next = self.critic_target(next_obs, next_pi).min(0).values

@@ -129,11 +129,15 @@ class RandomizedPriorEnsemble(nn.Module):
     def trainable_parameters(self) -> list[nn.Parameter]:
         return list(self.trainable.parameters())
 
-    def forward(self, x: Tensor, detach_weights: bool = False) -> Tensor:
-        """``detach_weights``: gradients reach ``x`` only, not the trainable heads' weights."""
+    def forward(
+        self, x: Tensor, detach_weights: bool = False, prior_values: Tensor | None = None
+    ) -> Tensor:
+        """``detach_weights``: gradients reach ``x`` only, not the trainable heads' weights.
+        ``prior_values``: the priors' outputs at ``x`` ``[H, B, out]`` when already known
+        (constants of a data set's inputs, computed once); then the priors are not run."""
         out = self.trainable(x, detach_weights)
         if self.beta != 0.0:
-            out = out + self.beta * self.prior(x)
+            out = out + self.beta * (self.prior(x) if prior_values is None else prior_values)
         return out
 
 

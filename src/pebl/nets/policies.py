@@ -167,11 +167,31 @@ class CriticEnsemble(nn.Module):
             return self.net.trainable_parameters()
         return list(self.net.parameters())
 
-    def forward(self, obs: Tensor, action: Tensor, detach_weights: bool = False) -> Tensor:
-        """``detach_weights``: gradients flow to the inputs (the actor's actions) only."""
+    def forward(
+        self, obs: Tensor, action: Tensor, detach_weights: bool = False,
+        prior_values: Tensor | None = None,
+    ) -> Tensor:
+        """``detach_weights``: gradients flow to the inputs (the actor's actions) only.
+        ``prior_values``: the priors' outputs at these inputs, ``[critics * heads, B]``, when
+        known (see :meth:`prior_table`); only for a batch of B pairs (no extra lead axes)."""
         lead = action.shape[:-1]
         x = torch.cat([obs, action], dim=-1).reshape(-1, obs.shape[-1] + action.shape[-1])
-        return self.net(x, detach_weights).view(self.critics, self.heads, *lead)
+        if prior_values is None:
+            out = self.net(x, detach_weights)
+        else:
+            out = self.net(x, detach_weights, prior_values=prior_values.unsqueeze(-1))
+        return out.view(self.critics, self.heads, *lead)
+
+    @torch.no_grad()
+    def prior_table(self, obs: Tensor, action: Tensor, chunk: int = 4096) -> Tensor:
+        """The frozen priors' outputs at N pairs ``(obs, action)``, ``[critics * heads, N]``
+        float32 (autocast off), computed in chunks: constants of a data set, computed once."""
+        if not isinstance(self.net, RandomizedPriorEnsemble):
+            raise ValueError("prior_table: this critic has no priors")
+        with torch.autocast(obs.device.type, enabled=False):
+            parts = [self.net.prior(torch.cat([o, a], dim=-1).float())[..., 0]
+                     for o, a in zip(obs.split(chunk), action.split(chunk), strict=True)]
+        return torch.cat(parts, dim=1)
 
 
 # ---------------------------------------------------------------------------------------------
