@@ -19,13 +19,16 @@ matmuls would cost if every operand were in cache). The script prints the solid 
 on updates/s and on the ratio to the 1024^3 float32 matmul rate (the ratio ``bench_updates.py``
 reports), the whole update's median time with the option, and the machine's copy bandwidth for
 1-32 MiB tensors (one ensemble activation is 4-8 MiB), which bounds the elementwise work (bias,
-ELU, prior additions, casts, Adam) that the matmul floor leaves out.
+ELU, prior additions, casts, Adam) that the matmul floor leaves out. "ELU passes": every ELU
+forward and ELU backward of the traced update run alone as compiled kernels on their own buffers
+(fastest of repeats): with the matmuls, a floor that holds while the activation is ELU.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -45,15 +48,23 @@ CASES = [("pebl_sac", "maze2d", {"heads": 15}), ("pebl_sac", "halfcheetah", {"he
          ("pebl_ddqn", "breakout", {"heads": 10}), ("sac", "maze2d", {})]
 
 
+ELU_OPS = {aten.elu.default, aten.elu_backward.default}
+
+
 class MatmulTrace(TorchDispatchMode):
-    """Records (op, args, kwargs) of every matmul-like call, tensors kept as metadata only."""
+    """Records (op, args, kwargs) of every matmul-like call, tensors kept as metadata only,
+    and the shape and dtype of every ELU (forward and backward) call."""
 
     def __init__(self) -> None:
         super().__init__()
         self.calls: list[tuple] = []
+        self.activations: list[tuple] = []  # (backward?, shape, dtype)
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
         kwargs = kwargs or {}
+        if func in ELU_OPS:
+            self.activations.append((func is aten.elu_backward.default,
+                                     tuple(args[0].shape), args[0].dtype))
         if func in MATMULS:
             def meta(x):
                 if isinstance(x, torch.Tensor):  # the storage's address: its reuse is kept
@@ -97,6 +108,26 @@ def degenerate(f, args: list) -> bool:
     return 1 in (a.shape[-2], a.shape[-1], b.shape[-1])
 
 
+def activation_floor(activations: list[tuple], seconds: float) -> float:
+    """Seconds for the update's ELU passes alone: each forward ELU and each ELU backward
+    (which needs exp(x) again) as one compiled kernel over its own buffers, in order, fastest
+    of repeats. The exp of every activation element is work no fusion removes while the
+    activation is ELU; bias adds, casts and prior additions can ride along in these passes."""
+    forward = torch.compile(torch.nn.functional.elu, dynamic=False)
+    backward = torch.compile(lambda g, x: aten.elu_backward(g, 1.0, 1.0, 1.0, False, x),
+                             dynamic=False)
+    calls = []
+    for is_backward, shape, dtype in activations:
+        x = torch.randn(shape).to(dtype)
+        if is_backward:
+            calls.append((backward, (torch.randn(shape).to(dtype), x)))
+        else:
+            calls.append((forward, (x,)))
+    for f, a in calls:  # compile outside the timing
+        f(*a)
+    return min_time(lambda: [f(*a) for f, a in calls], seconds)
+
+
 def copy_bandwidth(megabytes: int, seconds: float = 0.5) -> float:
     """GB/s (1e9 bytes) moved, read + write, by the fastest float32 copy of a tensor of this
     many MiB."""
@@ -135,6 +166,7 @@ def floor_case(name: str, shape: str, overrides: dict, option: str, seconds: flo
             shapes = [(tuple(x.shape), str(x.dtype)[6:], "contig" if x.is_contiguous() else
                        f"strides {x.stride()}") for x in a if isinstance(x, torch.Tensor)]
             print(f"  {1e3 * t:7.2f} ms  {f.__name__:<28} {shapes}")
+    act = activation_floor(trace.activations, seconds) if trace.activations else 0.0
     algo.set_speed(OPTIONS[option])
     whole = time_per_call(lambda: algo.update(batch), seconds=seconds)
     return {"algo": name, "shape": shape, "option": option, **overrides,
@@ -143,6 +175,10 @@ def floor_case(name: str, shape: str, overrides: dict, option: str, seconds: flo
             "gflop_per_update": flops / 1e9,
             "matmul_floor_ms": 1e3 * floor, "solid_matmul_floor_ms": 1e3 * floor_solid,
             "solid_matmul_warm_ms": 1e3 * warm, "update_ms": 1e3 * whole,
+            "elu_calls": len(trace.activations),
+            "elu_elements": sum(math.prod(sh) for _, sh, _ in trace.activations),
+            "elu_floor_ms": 1e3 * act,
+            "solid_matmul_plus_elu_floor_ms": 1e3 * (floor_solid + act),
             "solid_matmul_share_of_update": floor_solid / whole}
 
 
@@ -182,6 +218,15 @@ def main() -> None:
               f"{r['solid_matmul_warm_ms']:>8.1f} {r['max_updates_per_s']:>10.1f} "
               f"{r['max_ratio_to_f32_matmul']:>9.1%} {r['option']:<13} {r['update_ms']:>10.1f} "
               f"{1e3 / r['update_ms']:>7.1f} {r['ratio_to_f32_matmul']:>7.1%}")
+    for r in rows:
+        if r["elu_calls"]:
+            both = r["solid_matmul_plus_elu_floor_ms"]
+            r["max_updates_per_s_with_elu"] = 1e3 / both
+            print(f"{r['algo']:<10} {r['shape']:<12} {r['traced']:<14} ELU passes "
+                  f"{r['elu_calls']} ({r['elu_elements'] / 1e6:.1f} M elements): "
+                  f"{r['elu_floor_ms']:.1f} ms; solid matmuls + ELU passes {both:.1f} ms = at "
+                  f"most {1e3 / both:.1f} updates/s, "
+                  f"{r['gflop_per_update'] / (both / 1e3) / rate32:.1%} of f32 matmul")
     print("matmuls: solid / all (solid: no dimension of size 1). all, solid: the update's "
           "matmuls replayed in order, fastest of repeats; max upd/s and max /f32 from solid. "
           "warm: each solid matmul timed alone, operands hot in cache, summed. update: median.")
