@@ -1,14 +1,17 @@
 """Gradient updates per second of pebl's algorithms, beside the machine's matmul rate.
 
-    python benchmarks/bench_updates.py [--seconds 5] [--threads N] [--device cpu]
+    python benchmarks/bench_updates.py [--seconds 5] [--rounds 5] [--threads N] [--device cpu]
                                        [--only pebl_sac,...] [--options float32,compile,...]
 
-Prints the float32 and bfloat16 matmul rates measured in the same run, then, for each algorithm
-and speed option (``pebl.speed``: float32 eager = the reference; ``compile``; ``bf16``;
-``compile+bf16``), updates/s, GFLOP per update (matmuls and convolutions, counted by torch's
-FlopCounterMode on the eager float32 update, forward + backward), the achieved GFLOP/s and its
-ratio to the float32 rate (and, for bf16 rows, to the bf16 rate). Compiled rows pay their
-compilation before the timing starts.
+Every case (algorithm x speed option) is built and compiled first; then ``--rounds`` interleaved
+rounds each measure the float32 and bfloat16 matmul rates and time every case (median of its
+updates in the round), so slow drifts of this shared machine hit all cases alike. Each row
+reports medians over the rounds, and its ratio to the matmul rate of the same round (median,
+with the range over rounds). For each algorithm and speed option (``pebl.speed``: float32
+eager = the reference; ``compile``; ``bf16``; ``compile+bf16``): updates/s, GFLOP per update
+(matmuls and convolutions, counted by torch's FlopCounterMode on the eager float32 update,
+forward + backward), the achieved GFLOP/s and its ratio to the float32 rate (and, for bf16
+rows, to the bf16 rate). Compiled rows pay their compilation before the timing starts.
 """
 
 from __future__ import annotations
@@ -16,12 +19,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from common import count_flops, matmul_rate, time_per_call  # noqa: E402
+from common import ALLOCATOR_TUNED, count_flops, matmul_rate, time_per_call  # noqa: E402
 
 from pebl import algos  # noqa: E402
 from pebl.data import Batch, Transitions  # noqa: E402
@@ -104,20 +108,52 @@ def build_case(name: str, shape: str, overrides: dict, device: str = "cpu") -> t
     return algo, batch
 
 
-def bench(name: str, shape: str, overrides: dict, option: str, seconds: float,
-          device: str) -> dict:
-    algo, batch = build_case(name, shape, overrides, device)
-    flops = count_flops(lambda: algo.update(batch))  # eager float32: the algorithm's FLOPs
-    algo.set_speed(OPTIONS[option])
-    sec = time_per_call(lambda: algo.update(batch), seconds=seconds, device=device)
-    return {"algo": name, "shape": shape, "option": option, **overrides, "batch": BATCH,
-            "updates_per_s": 1 / sec, "ms_per_update": 1e3 * sec,
-            "gflop_per_update": flops / 1e9, "achieved_gflops": flops / sec / 1e9}
+class Case:
+    """One algorithm and speed option, built once and timed in every round."""
+
+    def __init__(self, name: str, shape: str, overrides: dict, option: str, device: str):
+        self.name, self.shape, self.overrides, self.option = name, shape, overrides, option
+        self.algo, self.batch = build_case(name, shape, overrides, device)
+        # eager float32: the algorithm's FLOPs
+        self.flops = count_flops(lambda: self.algo.update(self.batch))
+        self.algo.set_speed(OPTIONS[option])
+        for _ in range(3):  # compilation and warm-up
+            self.algo.update(self.batch)
+        self.seconds: list[float] = []  # median seconds per update, one per round
+
+    def time_round(self, seconds: float, device: str) -> float:
+        sec = time_per_call(lambda: self.algo.update(self.batch), warmup=1, seconds=seconds,
+                            device=device)
+        self.seconds.append(sec)
+        return sec
+
+
+def median(values: list[float]) -> float:
+    v = sorted(values)
+    return v[len(v) // 2] if len(v) % 2 else 0.5 * (v[len(v) // 2 - 1] + v[len(v) // 2])
+
+
+def summarise(case: Case, rates32: list[float], rates16: list[float]) -> dict:
+    """Medians over rounds; each round's ratio is to the matmul rate measured in that round."""
+    ratios = [case.flops / s / 1e9 / r for s, r in zip(case.seconds, rates32, strict=True)]
+    ratios16 = [case.flops / s / 1e9 / r for s, r in zip(case.seconds, rates16, strict=True)]
+    sec = median(case.seconds)
+    bf16 = "bf16" in case.option
+    return {"algo": case.name, "shape": case.shape, "option": case.option, **case.overrides,
+            "batch": BATCH, "updates_per_s": 1 / sec, "ms_per_update": 1e3 * sec,
+            "ms_per_update_rounds": [1e3 * x for x in case.seconds],
+            "gflop_per_update": case.flops / 1e9, "achieved_gflops": case.flops / sec / 1e9,
+            "ratio_to_matmul": median(ratios), "ratio_to_matmul_min": min(ratios),
+            "ratio_to_matmul_max": max(ratios),
+            "ratio_to_bf16_matmul": median(ratios16) if bf16 else None}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--seconds", type=float, default=5.0)
+    parser.add_argument("--seconds", type=float, default=5.0,
+                        help="timing per case, spread over the rounds")
+    parser.add_argument("--rounds", type=int, default=5,
+                        help="interleaved rounds: each times every case and both matmul rates")
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--json", default=None, help="also write the rows to this file")
@@ -125,6 +161,7 @@ def main() -> None:
     parser.add_argument("--options", default=",".join(OPTIONS),
                         help="speed options (DDQN, discrete BCQ, BC: float32 only)")
     args = parser.parse_args()
+    start = time.perf_counter()
     if args.threads:
         torch.set_num_threads(args.threads)
     options = args.options.split(",")
@@ -142,28 +179,41 @@ def main() -> None:
         cases += [(name, shape, o, opt) for opt in opts]
     if args.only:
         cases = [c for c in cases if c[0] in args.only.split(",")]
-    rate32 = matmul_rate(torch.float32, device=args.device)
-    rate16 = matmul_rate(torch.bfloat16, device=args.device)
-    rows = [bench(name, shape, o, opt, args.seconds, args.device) for name, shape, o, opt in cases]
-    rate32 = max(rate32, matmul_rate(torch.float32, device=args.device))  # before and after
-    rate16 = max(rate16, matmul_rate(torch.bfloat16, device=args.device))
+    built = [Case(name, shape, o, opt, args.device) for name, shape, o, opt in cases]
+    rates32: list[float] = []
+    rates16: list[float] = []
+    for _ in range(args.rounds):  # interleaved: every case and both rates in every round
+        rates32.append(matmul_rate(torch.float32, seconds=0.5, device=args.device))
+        rates16.append(matmul_rate(torch.bfloat16, seconds=0.5, device=args.device))
+        for case in built:
+            case.time_round(args.seconds / args.rounds, args.device)
+    rows = [summarise(case, rates32, rates16) for case in built]
+    rate32, rate16 = median(rates32), median(rates16)
     print(f"machine: {machine_info(args.device)}")
-    print(f"float32 matmul (1024^3): {rate32:.1f} GFLOP/s; bfloat16: {rate16:.1f} GFLOP/s")
-    print(f"{'algo':<10} {'shape':<12} {'priors':<7} {'option':<13} {'updates/s':>10} {'ms':>8} "
-          f"{'GFLOP/upd':>10} {'GFLOP/s':>9} {'/f32 rate':>9} {'/bf16 rate':>10}")
+    print(f"float32 matmul (1024^3): median {rate32:.1f} GFLOP/s over {args.rounds} rounds "
+          f"({min(rates32):.0f}-{max(rates32):.0f}); bfloat16: {rate16:.1f} "
+          f"({min(rates16):.0f}-{max(rates16):.0f})")
+    print(f"{'algo':<10} {'shape':<12} {'variant':<7} {'option':<13} {'updates/s':>10} {'ms':>8} "
+          f"{'GFLOP/upd':>10} {'GFLOP/s':>9} {'/f32 rate':>9} {'(range)':>13} {'/bf16 rate':>10}")
     for r in rows:
-        r["ratio_to_matmul"] = r["achieved_gflops"] / rate32
-        bf16 = "bf16" in r["option"]
-        r["ratio_to_bf16_matmul"] = r["achieved_gflops"] / rate16 if bf16 else None
-        print(f"{r['algo']:<10} {r['shape']:<12} {r.get('prior_torso', ''):<7} "
+        bf16 = r["ratio_to_bf16_matmul"] is not None
+        variant = ("frozen" if r.get("prior_torso") == "frozen" else
+                   "cached" if r.get("cache_data_priors") else r.get("activation", ""))
+        print(f"{r['algo']:<10} {r['shape']:<12} {variant:<7} "
               f"{r['option']:<13} {r['updates_per_s']:>10.2f} "
               f"{r['ms_per_update']:>8.2f} {r['gflop_per_update']:>10.3f} "
               f"{r['achieved_gflops']:>9.1f} {r['ratio_to_matmul']:>9.1%} "
+              f"{r['ratio_to_matmul_min']:>6.1%}-{r['ratio_to_matmul_max']:<6.1%} "
               + (f"{r['ratio_to_bf16_matmul']:>10.1%}" if bf16 else f"{'':>10}"))
     if args.json:
-        Path(args.json).write_text(json.dumps({"matmul_gflops_f32": rate32,
-                                               "matmul_gflops_bf16": rate16, "rows": rows,
-                                               "machine": machine_info(args.device)}, indent=2))
+        Path(args.json).write_text(json.dumps({
+            "matmul_gflops_f32": rate32, "matmul_gflops_bf16": rate16, "rows": rows,
+            "matmul_gflops_f32_rounds": rates32, "matmul_gflops_bf16_rounds": rates16,
+            "rounds": args.rounds,
+            "machine": machine_info(args.device), "torch": torch.__version__,
+            "allocator_tuned": ALLOCATOR_TUNED, "seconds": args.seconds,
+            "command": " ".join(sys.argv), "finished": time.strftime("%Y-%m-%d %H:%M:%S"),
+            "wall_time_s": time.perf_counter() - start}, indent=2))
 
 
 if __name__ == "__main__":

@@ -116,3 +116,13 @@ def test_fast_wrappers_are_cached_per_function_not_per_name():
     assert actor is not critic
     assert fast.fast(fast.critic.forward) is critic  # a fresh binding finds the cached wrapper
     assert len(fast._fast) == 2
+
+
+def test_compiling_raises_dynamos_recompile_limit_and_allocator_tuning_is_idempotent():
+    """Each algorithm object compiles its own entry of a shared function: past dynamo's
+    default limit of 8 the next one would run eager without a word."""
+    from pebl.speed import accelerate, keep_freed_memory
+
+    accelerate(lambda x: x + 1, SpeedOptions(compile=True), torch.device("cpu"))
+    assert torch._dynamo.config.recompile_limit >= 256
+    assert keep_freed_memory() == keep_freed_memory()

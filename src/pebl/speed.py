@@ -99,6 +99,12 @@ def accelerate(fn: Callable[..., Any], options: SpeedOptions, device: torch.devi
     if options.precision == "float32" and not options.compile:
         return fn
     bf16 = options.precision == "bf16"
+    if options.compile:
+        # Each algorithm object adds its own compiled entry for a shared function (guards on
+        # self); past dynamo's default of 8 the next one would silently run eager (seen with
+        # 10 compiled algorithms in one benchmark process). pebl.train also resets the
+        # compiler at the start of each compiled run, freeing earlier runs' entries.
+        torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 256)
     inner = torch.compile(fn, dynamic=False) if options.compile else fn
 
     def run(*args: Any) -> Any:

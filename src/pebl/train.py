@@ -210,6 +210,8 @@ def train(
         raise PeblError("device cuda requested but CUDA is not available")
     speed = SpeedOptions(cfg.compile, cfg.precision)
     keep_freed_memory()
+    if speed.compile:
+        torch.compiler.reset()  # earlier runs' compiled code (an experiment runs many in turn)
     torch.manual_seed(cfg.seed)
     algo = algos.build(algo_name, obs_shape, n_actions, algo_config, device=device)
     algo.set_speed(speed)
