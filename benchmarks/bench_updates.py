@@ -11,13 +11,16 @@ with the range over rounds). For each algorithm and speed option (``pebl.speed``
 eager = the reference; ``compile``; ``bf16``; ``compile+bf16``): updates/s, GFLOP per update
 (matmuls and convolutions, counted by torch's FlopCounterMode on the eager float32 update,
 forward + backward), the achieved GFLOP/s and its ratio to the float32 rate (and, for bf16
-rows, to the bf16 rate). Compiled rows pay their compilation before the timing starts.
+rows, to the bf16 rate), and the minor page faults per update (memory the allocator handed
+back to the OS and faulted in again; see ``pebl.speed.keep_freed_memory``). Compiled rows pay
+their compilation before the timing starts.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import resource
 import sys
 import time
 from pathlib import Path
@@ -120,10 +123,19 @@ class Case:
         for _ in range(3):  # compilation and warm-up
             self.algo.update(self.batch)
         self.seconds: list[float] = []  # median seconds per update, one per round
+        self.faults: list[float] = []  # minor page faults per update, one per round
 
     def time_round(self, seconds: float, device: str) -> float:
-        sec = time_per_call(lambda: self.algo.update(self.batch), warmup=1, seconds=seconds,
-                            device=device)
+        calls = [0]
+
+        def update() -> None:
+            self.algo.update(self.batch)
+            calls[0] += 1
+
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        sec = time_per_call(update, warmup=1, seconds=seconds, device=device)
+        self.faults.append((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+                           / calls[0])
         self.seconds.append(sec)
         return sec
 
@@ -145,7 +157,8 @@ def summarise(case: Case, rates32: list[float], rates16: list[float]) -> dict:
             "gflop_per_update": case.flops / 1e9, "achieved_gflops": case.flops / sec / 1e9,
             "ratio_to_matmul": median(ratios), "ratio_to_matmul_min": min(ratios),
             "ratio_to_matmul_max": max(ratios),
-            "ratio_to_bf16_matmul": median(ratios16) if bf16 else None}
+            "ratio_to_bf16_matmul": median(ratios16) if bf16 else None,
+            "page_faults_per_update": median(case.faults)}
 
 
 def main() -> None:
@@ -194,7 +207,8 @@ def main() -> None:
           f"({min(rates32):.0f}-{max(rates32):.0f}); bfloat16: {rate16:.1f} "
           f"({min(rates16):.0f}-{max(rates16):.0f})")
     print(f"{'algo':<10} {'shape':<12} {'variant':<7} {'option':<13} {'updates/s':>10} {'ms':>8} "
-          f"{'GFLOP/upd':>10} {'GFLOP/s':>9} {'/f32 rate':>9} {'(range)':>13} {'/bf16 rate':>10}")
+          f"{'GFLOP/upd':>10} {'GFLOP/s':>9} {'/f32 rate':>9} {'(range)':>13} {'/bf16 rate':>10} "
+          f"{'faults':>7}")
     for r in rows:
         bf16 = r["ratio_to_bf16_matmul"] is not None
         variant = ("frozen" if r.get("prior_torso") == "frozen" else
@@ -204,7 +218,8 @@ def main() -> None:
               f"{r['ms_per_update']:>8.2f} {r['gflop_per_update']:>10.3f} "
               f"{r['achieved_gflops']:>9.1f} {r['ratio_to_matmul']:>9.1%} "
               f"{r['ratio_to_matmul_min']:>6.1%}-{r['ratio_to_matmul_max']:<6.1%} "
-              + (f"{r['ratio_to_bf16_matmul']:>10.1%}" if bf16 else f"{'':>10}"))
+              + (f"{r['ratio_to_bf16_matmul']:>10.1%}" if bf16 else f"{'':>10}")
+              + f" {r['page_faults_per_update']:>7.0f}")
     if args.json:
         Path(args.json).write_text(json.dumps({
             "matmul_gflops_f32": rate32, "matmul_gflops_bf16": rate16, "rows": rows,
