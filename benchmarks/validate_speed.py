@@ -13,9 +13,11 @@ gradient entries near zero.) Tolerances (the pass/fail line, first update): comp
 1e-4 of the gradient and of the losses (reassociation only); bf16 0.02 of the gradient and 0.05
 of the losses (bfloat16 keeps 8 bits of mantissa, ~0.4 % per rounding).
 
-``train``: a short training run per option (PEBL DDQN on the MinAtar Breakout ε = 0.5 data
-set of seed 0, which ``pebl experiment minatar`` makes) beside float32 runs with seeds 0-2:
-final return and value statistics of each option against the float32 seeds' spread.
+``train``: a short training run per option (by default PEBL DDQN on the MinAtar Breakout
+ε = 0.5 data set of seed 0, which ``pebl experiment minatar`` makes; ``--algo pebl_sac
+--dataset data/maze2d/...`` for PEBL SAC, which also gets a run with ``cache_data_priors``)
+beside float32 runs with seeds 0-2: final return and value statistics of each option against
+the float32 seeds' spread.
 """
 
 from __future__ import annotations
@@ -95,21 +97,25 @@ def run_train(args: argparse.Namespace) -> dict:
     if not dataset.exists():
         raise SystemExit(f"{dataset} does not exist: run `pebl experiment minatar --profile "
                          "small --games breakout --epsilons 0.5 --seeds 0 --algos bc` first")
-    runs = [("float32", SpeedOptions(), s) for s in (0, 1, 2)]
-    runs += [(label, o, 0) for label, (o, _, _) in OPTIONS.items()]
+    runs = [("float32", SpeedOptions(), s, None) for s in (0, 1, 2)]
+    runs += [(label, o, 0, None) for label, (o, _, _) in OPTIONS.items()]
+    if args.algo == "pebl_sac":  # the same function: should equal float32 seed 0
+        runs.append(("cached data priors", SpeedOptions(), 0, {"cache_data_priors": "true"}))
     rows = []
-    for label, option, seed in runs:
+    for label, option, seed, overrides in runs:
         cfg = TrainConfig(steps=args.steps, seed=seed, eval_episodes=args.episodes,
                           log_every=500, checkpoint_every=args.steps, progress=False,
                           tensorboard=False, compile=option.compile,
                           precision=option.precision)
-        run_dir = Path(args.runs_dir) / f"{label}_seed{seed}"
-        result = run_training("pebl_ddqn", dataset, run_dir, cfg)
+        run_dir = Path(args.runs_dir) / f"{label.replace(' ', '_')}_seed{seed}"
+        result = run_training(args.algo, dataset, run_dir, cfg, overrides)
         with open(run_dir / "metrics.csv") as f:  # the last logged training metrics
             last = {k: float(v) for k, v in list(csv.DictReader(f))[-1].items() if v}
         row = {"option": label, "seed": seed, "return_mean": result["return_mean"],
+               "normalized_score": result.get("normalized_score"),
                "overestimation_mean": (result.get("overestimation") or {}).get("mean"),
-               "q_data_mean": last.get("q_data_mean"), "loss": last.get("loss"),
+               "q_data_mean": last.get("q_data_mean"),
+               "loss": last.get("loss", last.get("critic_loss")),
                "sigma_data": last.get("sigma_data"), "wall_s": result.get("wall_time_s")}
         rows.append(row)
         print(json.dumps(row))
@@ -127,8 +133,8 @@ def run_train(args: argparse.Namespace) -> dict:
                     "value": r[key], "float32_range": [lo, hi],
                     "within_spread": lo - pad <= r[key] <= hi + pad,
                 }
-    return {"rows": rows, "verdict": verdict, "steps": args.steps, "episodes": args.episodes,
-            "dataset": str(dataset)}
+    return {"rows": rows, "verdict": verdict, "algo": args.algo, "steps": args.steps,
+            "episodes": args.episodes, "dataset": str(dataset)}
 
 
 def main() -> None:
@@ -136,6 +142,7 @@ def main() -> None:
     p.add_argument("part", choices=["agree", "train"])
     p.add_argument("--json", default=None)
     p.add_argument("--only", default=None, help="agree: comma-separated algorithm names")
+    p.add_argument("--algo", default="pebl_ddqn", help="train: the algorithm")
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--dataset", default="data/minatar/breakout_eps0.5_seed0_n50000.hdf5")
