@@ -104,3 +104,20 @@ def test_ensemble_linear_paths_agree_with_and_without_gradients():
     per_head = torch.stack([x @ layer.weight[h] + layer.bias[h] for h in range(3)])
     torch.testing.assert_close(with_grad, per_head, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(without, per_head, rtol=1e-5, atol=1e-5)
+
+
+def test_relu_compiled_form_has_relus_values_and_gradient():
+    """pebl's ReLU is written 0.5 (x + |x|) under torch.compile (inductor's bool-mask backward
+    is slow on CPU): the same values, and the same gradient away from exactly 0."""
+    from pebl.nets.policies import ReLU, activation_class
+
+    assert activation_class("relu") is ReLU
+    act = ReLU()
+    x = torch.randn(64, 33, dtype=torch.float64)
+    x[x.abs() < 1e-6] = 0.5  # the forms differ only at exactly 0
+    x.requires_grad_(True)
+    compiled = torch.compile(act.forward, dynamic=False)
+    y = compiled(x)
+    assert torch.equal(y, torch.relu(x))
+    (g,) = torch.autograd.grad(y.sum(), x)
+    assert torch.equal(g, (x > 0).to(g.dtype))

@@ -35,7 +35,21 @@ from pebl.errors import PeblError
 from pebl.nets.ensemble import EnsembleMLP, RandomizedPriorEnsemble
 from pebl.nets.qnets import mlp
 
-ACTIVATIONS: dict[str, type[nn.Module]] = {"elu": nn.ELU, "relu": nn.ReLU, "tanh": nn.Tanh}
+
+class ReLU(nn.Module):
+    """``max(x, 0)``. Under ``torch.compile`` written ``0.5 * (x + |x|)``: the same values, and
+    the same gradient except at exactly 0 (g / 2 instead of 0). Compiled, ``torch.relu``'s
+    backward saves a bool mask, and inductor's CPU kernels read bool masks slowly: 4.5-18 ms per
+    pass over a PEBL SAC activation here, against ~1-3 ms for ELU's, which made compiled ReLU
+    slower than compiled ELU (``benchmarks/README.md``, session 8)."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        if torch.compiler.is_compiling():
+            return 0.5 * (x + x.abs())
+        return torch.relu(x)
+
+
+ACTIVATIONS: dict[str, type[nn.Module]] = {"elu": nn.ELU, "relu": ReLU, "tanh": nn.Tanh}
 LOG_2 = math.log(2.0)
 LOG_2PI = math.log(2.0 * math.pi)
 
