@@ -8,6 +8,8 @@ of ``Sampler.sample()`` alone and of sample + PEBL SAC update (batch 256, eager 
 the bytes held (data set, masks, the sampler's float copy of the terminals) against the raw
 float32 arrays of the D4RL file (observations, actions, rewards, terminals, timeouts, infos).
 Sizes are measured round-robin, so machine noise falls on all of them alike.
+``--prior-table``: also the wall time and size of PEBL SAC's ``cache_data_priors`` table (its
+critics' priors at every (s, a), built once per data set) at the largest size.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +28,7 @@ from common import matmul_rate, time_per_call  # noqa: E402
 
 from pebl import algos  # noqa: E402
 from pebl.data import Sampler, Transitions, bootstrap_masks  # noqa: E402
-from pebl.provenance import machine_info  # noqa: E402
+from pebl.provenance import command_line, machine_info  # noqa: E402
 
 HEADS = 15
 
@@ -55,6 +58,8 @@ def main() -> None:
     p.add_argument("--seconds", type=float, default=5.0)
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--json", default=None)
+    p.add_argument("--prior-table", action="store_true",
+                   help="time building PEBL SAC's cache_data_priors table at the largest size")
     args = p.parse_args()
     sizes = [int(s) for s in args.sizes.split(",")]
     _, cfg_cls, _ = algos.lookup("pebl_sac")
@@ -91,8 +96,18 @@ def main() -> None:
         print(f"{r['size']:>9} {r['sample_us']:>10.1f} {r['update_ms']:>17.1f} "
               f"{r['update_vs_smallest']:>12.2f} {r['held_mb']:>9.1f} {r['raw_float32_mb']:>11.1f} "
               f"{r['memory_ratio']:>6.2f}")
+    table = None
+    if args.prior_table:
+        n = sizes[-1]
+        data = setups[n][0]
+        start = time.perf_counter()
+        values = algo.critic.prior_table(data.observations, data.actions)
+        table = {"size": n, "build_s": time.perf_counter() - start,
+                 "mb": values.numel() * values.element_size() / 2**20}
+        print(f"cache_data_priors table at {n}: {table['build_s']:.1f} s, {table['mb']:.0f} MB")
     if args.json:
         Path(args.json).write_text(json.dumps({"rows": out, "matmul_gflops_f32": rate,
+                                               "prior_table": table, "command": command_line(),
                                                "machine": machine_info("cpu")}, indent=2))
 
 

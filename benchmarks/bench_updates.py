@@ -24,6 +24,7 @@ import resource
 import sys
 import time
 from pathlib import Path
+from statistics import median
 
 import torch
 
@@ -138,11 +139,6 @@ class Case:
                            / calls[0])
         self.seconds.append(sec)
         return sec
-
-
-def median(values: list[float]) -> float:
-    v = sorted(values)
-    return v[len(v) // 2] if len(v) % 2 else 0.5 * (v[len(v) // 2 - 1] + v[len(v) // 2])
 
 
 def summarise(case: Case, rates32: list[float], rates16: list[float]) -> dict:

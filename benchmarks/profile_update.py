@@ -22,13 +22,16 @@ from torch.profiler import ProfilerActivity, profile
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_updates import OPTIONS, SHAPES, build_case  # noqa: E402
 
+from pebl import algos  # noqa: E402
+from pebl.config import parse_assignments, with_overrides  # noqa: E402
+
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--algo", default="pebl_sac")
     parser.add_argument("--shape", default="maze2d", choices=sorted(SHAPES))
     parser.add_argument("--option", default="compile+bf16", choices=sorted(OPTIONS))
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=INT",
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="config override, e.g. heads=15 or prior_torso=frozen")
     parser.add_argument("--updates", type=int, default=20)
     parser.add_argument("--threads", type=int, default=None)
@@ -42,11 +45,11 @@ def main() -> None:
         inductor_config.cpp.enable_kernel_profile = True
     if args.threads:
         torch.set_num_threads(args.threads)
-    overrides = {}
-    for item in args.set:
-        key, value = item.split("=", 1)
-        overrides[key] = (int(value) if value.isdigit()
-                          else {"true": True, "false": False}.get(value.lower(), value))
+    # the CLI's parser: each value typed by its config field
+    _, config_cls, _ = algos.lookup(args.algo)
+    texts = parse_assignments(args.set)
+    config = with_overrides(config_cls(), texts)
+    overrides = {k: getattr(config, k) for k in texts}
     algo, batch = build_case(args.algo, args.shape, overrides)
     algo.set_speed(OPTIONS[args.option])
     for _ in range(5):  # compilation and warm-up outside the profile

@@ -447,4 +447,4 @@ def test_pebl_sac_data_prior_cache_matches_the_online_priors():
     for a, b in zip(cached.critic_params, online.critic_params, strict=True):
         torch.testing.assert_close(a, b)
     cached.load_state_dict(online.state_dict())
-    assert cached._prior_table is None  # rebuilt from the loaded priors
+    assert cached._data_table is None  # rebuilt from the loaded priors

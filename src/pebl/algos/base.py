@@ -9,7 +9,7 @@ so the trainer does that only when it logs.
 from __future__ import annotations
 
 import copy
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -44,6 +44,8 @@ class Algorithm:
         self.device = torch.device("cpu")
         self.speed = SpeedOptions()
         self._fast: dict[Any, Any] = {}
+        self._data: Transitions | None = None
+        self._data_table: Any = None  # see data_table
 
     def set_speed(self, options: SpeedOptions) -> None:
         """Run the heavy maths of :meth:`update` compiled and/or in bf16 (``pebl.speed``)."""
@@ -66,8 +68,18 @@ class Algorithm:
 
     def attach_data(self, data: Transitions) -> None:
         """Called by the trainer with the data set that every ``batch.index`` points into
-        (after a checkpoint is loaded). Default: nothing; an algorithm may precompute
-        per-transition constants from it."""
+        (after a checkpoint is loaded); kept for :meth:`data_table`."""
+        self._data, self._data_table = data, None
+
+    def data_table(self, build: Callable[[Transitions], Any]) -> Any:
+        """Per-transition constants of the attached data set (e.g. frozen priors' values),
+        ``build(data)`` on first use and kept until another data set is attached or a
+        checkpoint is loaded (the networks they come from may change); None without data."""
+        if self._data is None:
+            return None
+        if self._data_table is None:
+            self._data_table = build(self._data)
+        return self._data_table
 
     def update(self, batch: Batch) -> dict[str, Tensor]:
         raise NotImplementedError
@@ -102,6 +114,7 @@ class Algorithm:
                     obj.copy_(state[key])
             else:
                 obj.load_state_dict(state[key])
+        self._data_table = None  # built from the networks just replaced
 
     def modules(self) -> list[nn.Module]:
         return [m for m in self.checkpointed.values() if isinstance(m, nn.Module)]

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
-from typing import Any
 
 import torch
 from torch import Tensor
@@ -34,7 +33,7 @@ from pebl.algos.base import (
     huber,
     masked_ensemble_loss,
 )
-from pebl.data import Batch, Transitions
+from pebl.data import Batch
 from pebl.errors import PeblError
 from pebl.nets.ensemble import ensemble_mean_std
 from pebl.nets.qnets import EnsembleQNetwork
@@ -98,9 +97,6 @@ class PeblDDQN(Algorithm):
         self.log_c_pi = c_pi.log().requires_grad_(cfg.auto_c_pi)
         self.c_pi_opt = adam([self.log_c_pi], lr=cfg.c_pi_learning_rate)
         self.updates = torch.zeros((), dtype=torch.long)
-        # Frozen prior torso: beta * p_k on the data set's s and s', [H, N, A] each.
-        self._data: Transitions | None = None
-        self._prior_cache: tuple[Tensor, Tensor] | None = None
         self.checkpointed = {
             "q": self.q, "q_target": self.q_target, "opt": self.opt,
             "log_c_pi": self.log_c_pi, "c_pi_opt": self.c_pi_opt, "updates": self.updates,
@@ -145,27 +141,24 @@ class PeblDDQN(Algorithm):
         graph, and the target heads' values at s' ``[H, B]`` without."""
         return self.q(obs, prior), self.next_state_values(next_obs, c_pi, prior_next)
 
-    def attach_data(self, data: Transitions) -> None:
-        self._data, self._prior_cache = data, None
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        super().load_state_dict(state)
-        self._prior_cache = None  # the priors may have changed: recompute from the data
-
     @torch.no_grad()
     def cached_priors(self, index: Tensor | None) -> tuple[Tensor | None, Tensor | None]:
         """The frozen priors' values at the batch's s and s' ``[H, B, A]``, gathered from a
-        table computed once per data set (float32, chunks of 4096 states); ``(None, None)``
-        where they are not cacheable (shared torso, no data attached, hand-made batch)."""
-        if self.q.prior_torso is None or self._data is None or index is None:
+        table computed once per data set (``Algorithm.data_table``; float32, chunks of 4096
+        states); ``(None, None)`` where they are not cacheable (shared torso, no data
+        attached, hand-made batch)."""
+        if self.q.prior_torso is None or index is None:
             return None, None
-        if self._prior_cache is None:
-            def table(observations: Tensor) -> Tensor:
-                chunks = [self.q.prior_values(o) for o in observations.split(4096)]
-                return torch.cat(chunks, dim=1)
-            self._prior_cache = (table(self._data.observations),
-                                 table(self._data.next_observations))
-        prior_obs, prior_next = self._prior_cache
+
+        def table(observations: Tensor) -> Tensor:
+            chunks = [self.q.prior_values(o) for o in observations.split(4096)]
+            return torch.cat(chunks, dim=1)
+
+        tables = self.data_table(
+            lambda data: (table(data.observations), table(data.next_observations)))
+        if tables is None:
+            return None, None
+        prior_obs, prior_next = tables
         return prior_obs[:, index], prior_next[:, index]
 
     def update(self, batch: Batch) -> dict[str, Tensor]:

@@ -35,14 +35,13 @@ Randomness: the algorithm's own checkpointed generator (``nets.policies.RandomSt
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import torch
 from torch import Tensor
 
 from pebl.algos.base import ValueEstimate, adam, masked_ensemble_loss
 from pebl.algos.sac import SAC, TD_LOSSES, SACConfig
-from pebl.data import Batch, Transitions
+from pebl.data import Batch
 from pebl.errors import PeblError
 from pebl.nets.ensemble import ensemble_mean_std
 from pebl.nets.policies import (
@@ -97,26 +96,16 @@ class PeblSAC(SAC):
         self.c_pi = LogScalar(config.c_pi).to(self.device)
         self.c_pi_opt = adam(self.c_pi.parameters(), lr=config.c_pi_learning_rate)
         self.checkpointed.update({"c_pi": self.c_pi, "c_pi_opt": self.c_pi_opt})
-        self._data: Transitions | None = None
-        self._prior_table: Tensor | None = None  # [2H, N]: the priors at the data's (s, a)
-
-    def attach_data(self, data: Transitions) -> None:
-        self._data, self._prior_table = data, None
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        super().load_state_dict(state)
-        self._prior_table = None  # the priors may have changed: recompute from the data
 
     def data_priors(self, index: Tensor | None) -> Tensor | None:
-        """The critics' frozen priors at the batch's (s, a) ``[2H, B]``, from the table of the
-        attached data set (``cache_data_priors``); None where not cached (option off, no data
-        attached, a hand-made batch): then the update runs the priors itself."""
-        if not self.config.cache_data_priors or self._data is None or index is None:
+        """The critics' frozen priors at the batch's (s, a) ``[2H, B]``, from a table over the
+        attached data set (``cache_data_priors``; ``Algorithm.data_table``); None where not
+        cached (option off, no data attached, a hand-made batch): then the update runs them."""
+        if not self.config.cache_data_priors or index is None:
             return None
-        if self._prior_table is None:
-            self._prior_table = self.critic.prior_table(
-                flat_obs(self._data.observations), self._data.actions.to(torch.float32))
-        return self._prior_table[:, index]
+        table = self.data_table(lambda data: self.critic.prior_table(
+            flat_obs(data.observations), data.actions.to(torch.float32)))
+        return None if table is None else table[:, index]
 
     def build_critic(self) -> CriticEnsemble:
         cfg = self.config
