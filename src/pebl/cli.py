@@ -67,6 +67,8 @@ COMMANDS: list[tuple[str, str, str]] = [
      "pebl.commands:train_expert"),
     ("experiment", "run a thesis experiment grid (minatar, maze2d) and aggregate it",
      "pebl.experiments.runner:experiment"),
+    ("queue", "work through a queue file of long runs (several workers; resumes from results)",
+     "pebl.experiments.queue"),
     ("plot", "aggregate an experiment's result files into tables and figures",
      "pebl.experiments.runner:plot"),
     ("uncertainty-map", "thesis Figure 7.5: PEBL SAC's penalty and penalised value over a maze",

@@ -3,11 +3,27 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import fcntl
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from pebl.errors import PeblError
+
+
+@contextlib.contextmanager
+def dataset_lock(dataset: Path) -> Iterator[None]:
+    """Hold an exclusive lock beside ``dataset`` (blocking): the worker that gets it first
+    builds the file, the others wait and then find it built."""
+    lock = dataset.with_name(dataset.name + ".lock")
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    with lock.open("a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def schedule(every: int, log_every: int, steps: int) -> int:

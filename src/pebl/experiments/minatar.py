@@ -13,11 +13,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
 from pebl.errors import PeblError
 from pebl.experiments.grid import (
+    dataset_lock,
     float_list,
     int_list,
     keep_metrics,
@@ -66,7 +68,13 @@ def data_seed(seed: int, epsilon: float) -> int:
 
 
 def run_name(game: str, algo: str, epsilon: float, seed: int) -> str:
+    """``algo`` is the run's label: the algorithm, or ``<algo>-<tag>`` for an ablation."""
     return f"{game}_{algo}_eps{epsilon:g}_seed{seed}"
+
+
+def run_label(result: dict) -> str:
+    """The label a result is tabled under: ``algo``, or ``algo-tag`` for a tagged ablation."""
+    return f"{result['algo']}-{result['tag']}" if result.get("tag") else result["algo"]
 
 
 def add_grid_arguments(p: argparse.ArgumentParser) -> None:
@@ -81,11 +89,17 @@ def add_grid_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data-dir", default="data/minatar")
     p.add_argument("--runs-dir", default="runs/minatar")
     p.add_argument("--results", default=None, help="default: results/minatar/<profile>")
+    p.add_argument("--set", action="append", metavar="NAME=VALUE",
+                   help="override an algorithm setting for every run (needs --tag)")
+    p.add_argument("--tag", default=None,
+                   help="name of an ablation: its runs are <algo>-<tag> in file names, tables "
+                        "and figures, so they never mix with the default configuration's")
 
 
 def run_grid(args: argparse.Namespace, prof: Profile) -> None:
     from pebl.algos import REGISTRY
     from pebl.commands import make_minatar_dataset, print_result, run_training
+    from pebl.config import parse_assignments
     from pebl.envs.minatar import GAMES as ALL_GAMES
     from pebl.io import write_json
     from pebl.train import TrainConfig
@@ -101,6 +115,12 @@ def run_grid(args: argparse.Namespace, prof: Profile) -> None:
     for game in args.games:
         if game not in ALL_GAMES:
             raise PeblError(f"unknown game {game!r}; choose from {', '.join(ALL_GAMES)}")
+    tag = getattr(args, "tag", None)
+    overrides = parse_assignments(getattr(args, "set", None))
+    if overrides and not tag:
+        raise PeblError("--set changes the algorithm: name the ablation with --tag")
+    if tag is not None and not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9.=+]*", tag):
+        raise PeblError(f"--tag {tag!r}: use letters, digits and . = + only")
     results_dir = Path(args.results) / "runs"
     results_dir.mkdir(parents=True, exist_ok=True)
     total = len(seeds) * len(epsilons) * len(args.games) * len(args.algos)
@@ -112,14 +132,17 @@ def run_grid(args: argparse.Namespace, prof: Profile) -> None:
                            / f"{game}_eps{eps:g}_seed{seed}_n{prof.dataset_steps}.hdf5")
                 for algo in args.algos:
                     done += 1
-                    out = results_dir / f"{run_name(game, algo, eps, seed)}.json"
+                    label = f"{algo}-{tag}" if tag else algo
+                    out = results_dir / f"{run_name(game, label, eps, seed)}.json"
                     if reuse_result(out, steps, episodes):
                         continue
-                    if not dataset.exists():
-                        expert = (str(Path(args.expert_dir) / f"{game}.pt") if args.expert_dir
-                                  else "builtin")
-                        make_minatar_dataset(game, eps, prof.dataset_steps, data_seed(seed, eps),
-                                             dataset, expert, progress=not args.no_progress)
+                    with dataset_lock(dataset):  # built once, never by two workers at once
+                        if not dataset.exists():
+                            expert = (str(Path(args.expert_dir) / f"{game}.pt")
+                                      if args.expert_dir else "builtin")
+                            make_minatar_dataset(game, eps, prof.dataset_steps,
+                                                 data_seed(seed, eps), dataset, expert,
+                                                 progress=not args.no_progress)
                     log_every = min(500, steps)
                     cfg = TrainConfig(steps=steps, seed=seed, eval_episodes=episodes,
                                       checkpoint_every=schedule(prof.checkpoint_every, log_every,
@@ -128,9 +151,12 @@ def run_grid(args: argparse.Namespace, prof: Profile) -> None:
                                       progress=not args.no_progress,
                                       compile=args.compile, precision=args.precision)
                     run_dir = (Path(args.runs_dir) / args.profile / game / f"eps{eps:g}"
-                               / f"seed{seed}" / algo)
-                    result = run_training(algo, dataset, run_dir, cfg)
+                               / f"seed{seed}" / label)
+                    result = run_training(algo, dataset, run_dir, cfg, overrides)
                     result["profile"] = args.profile
+                    if tag:
+                        result["tag"] = tag
+                        result["overrides"] = overrides
                     keep_metrics(run_dir / "metrics.csv", Path(args.results), out.stem)
                     write_json(out, result)
                     print(f"[{done}/{total}] {game} eps={eps:g} seed={seed} ", end="")
@@ -158,7 +184,7 @@ def aggregate(results: Path) -> dict:
     cells: dict[tuple[str, str, float], list[dict]] = {}
     for r in rows:
         game = r["env"].partition(":")[2]
-        cells.setdefault((game, r["algo"], float(r["dataset"]["epsilon"])), []).append(r)
+        cells.setdefault((game, run_label(r), float(r["dataset"]["epsilon"])), []).append(r)
     summary = []
     for (game, algo, eps), runs in sorted(cells.items()):
         ret = bootstrap_ci([r["return_mean"] for r in runs])
@@ -270,7 +296,7 @@ def _value_curves(rows: list[dict], results: Path) -> None:
     curves: dict[tuple[str, float], list[tuple[str, int, list, list]]] = {}
     for r in rows:
         game, eps = r["env"].partition(":")[2], float(r["dataset"]["epsilon"])
-        path = results / "metrics" / f"{run_name(game, r['algo'], eps, r['seed'])}.csv"
+        path = results / "metrics" / f"{run_name(game, run_label(r), eps, r['seed'])}.csv"
         if r["algo"] == "bc" or not path.exists():
             continue
         with path.open() as f:
@@ -278,7 +304,7 @@ def _value_curves(rows: list[dict], results: Path) -> None:
                       if row.get("q_data_mean")]
         if points:
             steps, q = zip(*points, strict=True)
-            curves.setdefault((game, eps), []).append((r["algo"], r["seed"], steps, q))
+            curves.setdefault((game, eps), []).append((run_label(r), r["seed"], steps, q))
     if not curves:
         return
     games = sorted({g for g, _ in curves})

@@ -1,0 +1,146 @@
+"""``pebl queue FILE``: work through a committed list of long runs, several workers at a time.
+
+A queue file has one job per line, ``RESULT :: COMMAND`` (blank lines and ``#`` comments are
+skipped). A job is done when its ``RESULT`` file exists; the runner never decides that from
+anything else, so the queue resumes across sessions and machines from the committed results
+alone. Each worker takes the first job that is neither done nor held by another worker (an
+exclusive ``fcntl`` lock on ``<state>/<job hash>.lock``, released by the kernel when a worker
+dies, so a killed worker never blocks its job), runs it through ``bash -c`` and, with
+``--commit``, commits the job's ``RESULT`` (and any further paths it lists after ``RESULT``,
+comma-separated) to git at once. The commands themselves resume killed runs (every pebl
+training and grid command does), so a job interrupted in one session continues in the next.
+
+Start two single-thread workers in the background on a 2-core machine::
+
+    OMP_NUM_THREADS=1 pebl queue results/queue.txt --commit &
+    OMP_NUM_THREADS=1 pebl queue results/queue.txt --commit &
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import fcntl
+import hashlib
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+from pebl.errors import PeblError
+
+
+@dataclass(frozen=True)
+class Job:
+    line: int
+    outputs: tuple[Path, ...]  # the first is the result that marks the job done
+    command: str
+
+    @property
+    def key(self) -> str:
+        return hashlib.sha256(self.command.encode()).hexdigest()[:16]
+
+    def done(self) -> bool:
+        return self.outputs[0].exists()
+
+
+def parse_queue(path: Path) -> list[Job]:
+    """The jobs of a queue file, in order; a malformed line is an error naming it."""
+    if not path.is_file():
+        raise PeblError(f"queue {path}: no such file")
+    jobs = []
+    for number, raw in enumerate(path.read_text().splitlines(), start=1):
+        text = raw.strip()
+        if not text or text.startswith("#"):
+            continue
+        result, sep, command = text.partition(" :: ")
+        if not sep or not result.strip() or not command.strip():
+            raise PeblError(f"queue {path}, line {number}: expected 'RESULT :: COMMAND'")
+        outputs = tuple(Path(p.strip()) for p in result.split(",") if p.strip())
+        jobs.append(Job(number, outputs, command.strip()))
+    return jobs
+
+
+@contextlib.contextmanager
+def try_lock(path: Path) -> Iterator[bool]:
+    """Yield True while this process holds an exclusive lock on ``path``, False if another does."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            yield False
+            return
+        try:
+            os.ftruncate(fd, 0)
+            os.write(fd, f"{os.getpid()}\n".encode())
+            yield True
+        finally:
+            fcntl.flock(fd, fcntl.LOCK_UN)
+    finally:
+        os.close(fd)
+
+
+def commit(paths: tuple[Path, ...], message: str, attempts: int = 20) -> bool:
+    """``git add`` + ``git commit`` of ``paths`` only (other staged work stays staged);
+    retried while another git process holds the index lock."""
+    existing = [str(p) for p in paths if p.exists()]
+    for _ in range(attempts):
+        add = subprocess.run(["git", "add", "-f", "--", *existing], capture_output=True)
+        if add.returncode == 0:
+            done = subprocess.run(["git", "commit", "-q", "-m", message, "--", *existing],
+                                  capture_output=True)
+            if done.returncode == 0:
+                return True
+        time.sleep(3)
+    return False
+
+
+def run_queue(path: Path, state: Path, do_commit: bool, once: bool = False) -> int:
+    """Run jobs until none is left that this worker can take; returns the number of failures."""
+    failures = 0
+    failed: set[str] = set()
+    while True:
+        jobs = parse_queue(path)  # re-read: jobs may be appended while workers run
+        ran = False
+        for job in jobs:
+            if job.done() or job.key in failed:
+                continue
+            with try_lock(state / f"{job.key}.lock") as held:
+                if not held or job.done():
+                    continue
+                ran = True
+                print(f"[queue] line {job.line}: {job.command}", flush=True)
+                start = time.monotonic()
+                code = subprocess.run(["bash", "-c", job.command]).returncode
+                minutes = (time.monotonic() - start) / 60
+                if code == 0 and job.done():
+                    print(f"[queue] line {job.line} done in {minutes:.1f} min", flush=True)
+                    if do_commit and not commit(job.outputs, f"result: {job.outputs[0]}"):
+                        print(f"[queue] could not commit {job.outputs[0]}", flush=True)
+                else:
+                    failures += 1
+                    failed.add(job.key)
+                    print(f"[queue] line {job.line} FAILED (exit {code}) after "
+                          f"{minutes:.1f} min", flush=True)
+            break  # re-read the file and start from the top
+        if not ran or once:
+            return failures
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("queue", help="queue file: one 'RESULT :: COMMAND' per line")
+    p.add_argument("--state", default="runs/queue", help="where the workers' lock files live")
+    p.add_argument("--commit", action="store_true",
+                   help="git-commit each finished job's result file(s) at once")
+    p.add_argument("--once", action="store_true", help="run one job, then stop")
+
+
+def main(args: argparse.Namespace) -> int:
+    failures = run_queue(Path(args.queue), Path(args.state), args.commit, args.once)
+    print(f"[queue] nothing left to take ({failures} failed)", file=sys.stderr)
+    return 1 if failures else 0
