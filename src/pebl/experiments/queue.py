@@ -100,6 +100,14 @@ def commit(paths: tuple[Path, ...], message: str, attempts: int = 20) -> bool:
     return False
 
 
+def job_env() -> dict[str, str]:
+    """The worker's environment with its own interpreter's ``bin/`` first on PATH, so a job's
+    ``pebl`` is the worker's (a virtual environment need not be activated)."""
+    env = dict(os.environ)
+    env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
+    return env
+
+
 def run_queue(path: Path, state: Path, do_commit: bool, once: bool = False) -> int:
     """Run jobs until none is left that this worker can take; returns the number of failures."""
     failures = 0
@@ -116,7 +124,7 @@ def run_queue(path: Path, state: Path, do_commit: bool, once: bool = False) -> i
                 ran = True
                 print(f"[queue] line {job.line}: {job.command}", flush=True)
                 start = time.monotonic()
-                code = subprocess.run(["bash", "-c", job.command]).returncode
+                code = subprocess.run(["bash", "-c", job.command], env=job_env()).returncode
                 minutes = (time.monotonic() - start) / 60
                 if code == 0 and job.done():
                     print(f"[queue] line {job.line} done in {minutes:.1f} min", flush=True)
