@@ -270,3 +270,55 @@ def test_unknown_prior_torso_is_a_clear_error():
 
     with pytest.raises(PeblError, match="prior_torso.*shared, frozen"):
         PeblDDQN(OBS, 6, PeblDDQNConfig(heads=2, hidden=(4,), prior_torso="own"))
+
+
+# --------------------------------------------------------------------------- discrete CQL
+def test_cql_regulariser_matches_hand_computation():
+    from pebl.algos.cql_discrete import cql_regulariser
+
+    q = torch.tensor([[0.0, math.log(3.0), 0.0], [1.0, 1.0, 1.0]])
+    action = torch.tensor([1, 2])
+    # state 0: logsumexp(0, ln 3, 0) = ln(1 + 3 + 1) = ln 5; minus Q(s, a=1) = ln 3 -> ln(5/3)
+    # state 1: logsumexp(1, 1, 1) = 1 + ln 3; minus Q(s, a=2) = 1 -> ln 3
+    expected = (math.log(5.0 / 3.0) + math.log(3.0)) / 2
+    assert cql_regulariser(q, action).item() == pytest.approx(expected, rel=1e-6)
+
+
+def test_cql_loss_is_ddqn_td_loss_plus_alpha_times_regulariser():
+    from pebl.algos.cql_discrete import DiscreteCQL, DiscreteCQLConfig, cql_regulariser
+
+    torch.manual_seed(0)
+    cql = DiscreteCQL(OBS, 6, DiscreteCQLConfig(alpha=2.5, hidden=(8,)))
+    ddqn = DDQN(OBS, 6, DDQNConfig(hidden=(8,)))
+    ddqn.load_state_dict(cql.state_dict())  # the same networks and optimizer state
+    batch = make_batch()
+    q_all = cql.q(batch.obs).detach()
+    regulariser = cql_regulariser(q_all, batch.action).item()
+    m_cql, m_ddqn = cql.update(batch), ddqn.update(batch)
+    assert m_cql["td_loss"].item() == pytest.approx(m_ddqn["loss"].item(), rel=1e-6)
+    assert m_cql["cql_regulariser"].item() == pytest.approx(regulariser, rel=1e-6)
+    assert m_cql["loss"].item() == pytest.approx(m_ddqn["loss"].item() + 2.5 * regulariser,
+                                                 rel=1e-6)
+
+
+def test_cql_pushes_down_actions_the_data_does_not_take():
+    from pebl.algos.cql_discrete import DiscreteCQL, DiscreteCQLConfig
+
+    torch.manual_seed(0)
+    algo = DiscreteCQL(OBS, 6, DiscreteCQLConfig(alpha=5.0, hidden=(16,), learning_rate=1e-2))
+    batch = make_batch(b=2)
+    batch = Batch(obs=batch.obs, action=torch.tensor([3, 3]), reward=torch.zeros(2),
+                  terminal=torch.ones(2), next_obs=batch.next_obs, mask=None)
+    for _ in range(200):
+        algo.update(batch)
+    q = algo.q(batch.obs)
+    others = torch.cat([q[:, :3], q[:, 4:]], dim=1)
+    assert (q[:, 3:4] > others).all()  # the data's action ends up valued above every other
+
+
+def test_cql_refuses_negative_alpha():
+    from pebl.algos.cql_discrete import DiscreteCQL, DiscreteCQLConfig
+    from pebl.errors import PeblError
+
+    with pytest.raises(PeblError, match="alpha"):
+        DiscreteCQL(OBS, 6, DiscreteCQLConfig(alpha=-1.0))

@@ -10,6 +10,7 @@ from pebl.algos.bc_continuous import GaussianBC, GaussianBCConfig
 from pebl.algos.bcq import BCQ, BCQConfig
 from pebl.algos.bcq_discrete import DiscreteBCQ, DiscreteBCQConfig
 from pebl.algos.cql import CQL, CQLConfig
+from pebl.algos.cql_discrete import DiscreteCQL, DiscreteCQLConfig
 from pebl.algos.ddqn import DDQN, DDQNConfig
 from pebl.algos.pebl_ddqn import PeblDDQN, PeblDDQNConfig, PeblDDQNFrozenPriorConfig
 from pebl.algos.pebl_sac import PeblSAC, PeblSACConfig
@@ -23,6 +24,7 @@ REGISTRY: dict[str, tuple[type[Algorithm], type, str]] = {
     "ddqn": (DDQN, DDQNConfig, "discrete"),
     "bc": (BC, BCConfig, "discrete"),
     "bcq": (DiscreteBCQ, DiscreteBCQConfig, "discrete"),
+    "cql_discrete": (DiscreteCQL, DiscreteCQLConfig, "discrete"),
     "pebl_sac": (PeblSAC, PeblSACConfig, "continuous"),
     "sac": (SAC, SACConfig, "continuous"),
     "bc_gaussian": (GaussianBC, GaussianBCConfig, "continuous"),

@@ -30,10 +30,11 @@ from pebl.experiments.grid import (
 )
 from pebl.experiments.stats import bootstrap_ci
 
-ALGOS = ("bc", "ddqn", "bcq", "pebl_ddqn")
+ALGOS = ("bc", "ddqn", "bcq", "cql_discrete", "pebl_ddqn")
 # Named variants a grid may add with --algos (plotted when their results exist).
 VARIANTS = ("pebl_ddqn_frozen",)
-COLOURS = {"bc": "tab:green", "ddqn": "tab:red", "bcq": "tab:orange", "pebl_ddqn": "tab:blue",
+COLOURS = {"bc": "tab:green", "ddqn": "tab:red", "bcq": "tab:orange", "cql_discrete": "tab:brown",
+           "pebl_ddqn": "tab:blue",
            "pebl_ddqn_frozen": "tab:purple"}
 GAMES = ("breakout", "space_invaders")
 THESIS_EPSILONS = (0.0, 0.05, 0.1, 0.2, 0.33, 0.5, 0.66, 0.8, 1.0)
