@@ -44,7 +44,36 @@ def test_results_live_in_one_directory_per_profile(capsys):
     from pebl.experiments.runner import results_dir
 
     assert results_dir("minatar", "small", None) == Path("results/minatar/small")
-    assert results_dir("maze2d", "full", "elsewhere") == Path("elsewhere")
+    assert results_dir("maze2d", "thesis", "elsewhere") == Path("elsewhere")
     assert main(["plot", "minatar", "--profile", "nope"]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and "unknown profile 'nope'" in err and "medium" in err
+    assert err.count("\n") == 0 and "unknown profile 'nope'" in err and "thesis-steps" in err
+
+
+def test_no_profile_prints_the_thesis_plan_and_runs_nothing(tmp_path, capsys):
+    args = ["experiment", "minatar", "--data-dir", str(tmp_path / "data"),
+            "--runs-dir", str(tmp_path / "runs"), "--results", str(tmp_path / "results")]
+    assert main(args) == 2
+    out, err = capsys.readouterr()
+    assert "270 runs, 0 done, 270 to run" in out and "hours" in out
+    assert err.count("\n") == 1 and "--profile" in err
+    assert not (tmp_path / "data").exists() and not (tmp_path / "runs").exists()
+
+
+def test_ablation_tag_keeps_runs_apart_and_refuses_untagged_overrides(tmp_path, capsys,
+                                                                      tiny_expert_file):
+    experts = tmp_path / "experts"
+    experts.mkdir()
+    shutil.copy(tiny_expert_file, experts / "breakout.pt")
+    base = ["experiment", "minatar", "--profile", "tiny", "--games", "breakout",
+            "--algos", "pebl_ddqn", "--steps", "10", "--expert-dir", str(experts),
+            "--data-dir", str(tmp_path / "data"), "--runs-dir", str(tmp_path / "runs"),
+            "--results", str(tmp_path / "results"), "--no-progress"]
+    assert main([*base, "--set", "prior_scale=0"]) == 2
+    assert "--tag" in capsys.readouterr().err
+    assert main([*base, "--set", "prior_scale=0", "--tag", "beta0"]) == 0
+    result = json.loads((tmp_path / "results" / "runs"
+                         / "breakout_pebl_ddqn-beta0_eps0.5_seed0.json").read_text())
+    assert result["tag"] == "beta0" and result["config"]["prior_scale"] == 0.0
+    summary = json.loads((tmp_path / "results" / "summary.json").read_text())
+    assert [e["algo"] for e in summary] == ["pebl_ddqn-beta0"]

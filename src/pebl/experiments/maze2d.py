@@ -59,7 +59,7 @@ class Profile:
 
 PROFILES = {
     # The thesis protocol: 500k gradient steps, H = 15, 256x256 networks, 100 final episodes.
-    "full": Profile(500_000, (0, 1), 100, 25_000, 10),
+    "thesis": Profile(500_000, (0, 1), 100, 25_000, 10),
     # What this 2-core machine can run: see results/maze2d/README.md.
     "small": Profile(30_000, (0, 1), 100, 5_000, 10),
     # For tests and smoke runs only.
@@ -81,6 +81,13 @@ def add_grid_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data-dir", default="data/maze2d")
     p.add_argument("--runs-dir", default="runs/maze2d")
     p.add_argument("--results", default=None, help="default: results/maze2d/<profile>")
+
+
+def planned_runs(args: argparse.Namespace, profile: Profile) -> list[tuple[Path, str, int]]:
+    """Every run of the grid as (result file, algorithm, gradient steps), in running order."""
+    steps = args.steps or profile.steps
+    return [(Path(args.results) / "runs" / f"{run_name(maze, algo, seed)}.json", algo, steps)
+            for seed in args.seeds or profile.seeds for maze in args.mazes for algo in args.algos]
 
 
 def run_grid(args: argparse.Namespace, profile: Profile) -> None:

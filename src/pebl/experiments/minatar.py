@@ -51,11 +51,11 @@ class Profile:
 
 
 PROFILES = {
-    # The thesis protocol (SPEC §8): 75k steps, 3 seeds, 9 epsilons, 250 episodes.
-    "full": Profile(75_000, (0, 1, 2), THESIS_EPSILONS, 250),
-    # The thesis's 75k steps on the grid of the issue (2 seeds, 5 epsilons, 100 episodes):
-    # several sessions of this 2-core machine, see results/minatar/README.md.
-    "medium": Profile(75_000, (0, 1), (0.0, 0.2, 0.5, 0.8, 1.0), 100),
+    # The thesis protocol (its §7.1): 75k steps, 3 seeds, 9 epsilons, 250 episodes.
+    "thesis": Profile(75_000, (0, 1, 2), THESIS_EPSILONS, 250),
+    # The thesis's 75k gradient steps on 5 epsilons and 2 seeds, 100 episodes: about a day of
+    # this 2-core machine, see results/minatar/README.md.
+    "thesis-steps": Profile(75_000, (0, 1), (0.0, 0.2, 0.5, 0.8, 1.0), 100),
     # What this 2-core machine can run in a session or two: see results/minatar/README.md.
     "small": Profile(15_000, (0, 1), (0.0, 0.2, 0.5, 0.8, 1.0), 100, checkpoint_every=2_500),
     # For tests and smoke runs only.
@@ -97,6 +97,21 @@ def add_grid_arguments(p: argparse.ArgumentParser) -> None:
                         "and figures, so they never mix with the default configuration's")
 
 
+def planned_runs(args: argparse.Namespace, prof: Profile) -> list[tuple[Path, str, int]]:
+    """Every run of the grid as (result file, algorithm, gradient steps), in running order."""
+    tag = getattr(args, "tag", None)
+    steps = args.steps or prof.steps
+    runs = []
+    for seed in args.seeds or prof.seeds:
+        for eps in args.epsilons or prof.epsilons:
+            for game in args.games:
+                for algo in args.algos:
+                    label = f"{algo}-{tag}" if tag else algo
+                    name = run_name(game, label, eps, seed)
+                    runs.append((Path(args.results) / "runs" / f"{name}.json", algo, steps))
+    return runs
+
+
 def run_grid(args: argparse.Namespace, prof: Profile) -> None:
     from pebl.algos import REGISTRY
     from pebl.commands import make_minatar_dataset, print_result, run_training
@@ -124,7 +139,7 @@ def run_grid(args: argparse.Namespace, prof: Profile) -> None:
         raise PeblError(f"--tag {tag!r}: use letters, digits and . = + only")
     results_dir = Path(args.results) / "runs"
     results_dir.mkdir(parents=True, exist_ok=True)
-    total = len(seeds) * len(epsilons) * len(args.games) * len(args.algos)
+    total = len(planned_runs(args, prof))
     done = 0
     for seed in seeds:
         for eps in epsilons:
@@ -260,7 +275,8 @@ def _figures(summary: list[dict], results: Path) -> None:
         ax.axhline(0, color="k", lw=0.8)
         ax.set(title=game, xlabel="ε of the data-collection policy",
                ylabel="Q(s₀,a₀) − G₀")
-        ax.legend(fontsize=8)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
     fig.tight_layout()
     with atomic_path(results / "overestimation.png") as tmp:
         fig.savefig(tmp, format="png", dpi=120)
@@ -275,7 +291,8 @@ def _figures(summary: list[dict], results: Path) -> None:
                 ax.plot(s[0], s[1], marker="o", color=COLOURS[algo], label=algo)
                 ax.fill_between(s[0], s[2], s[3], color=COLOURS[algo], alpha=0.15)
         ax.set(title=game, xlabel="ε of the data-collection policy", ylabel="return")
-        ax.legend(fontsize=8)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
     fig.tight_layout()
     with atomic_path(results / "returns.png") as tmp:
         fig.savefig(tmp, format="png", dpi=120)

@@ -1,8 +1,13 @@
 """``pebl experiment NAME`` and ``pebl plot NAME``: the grids of the thesis experiments.
 
-Each experiment module provides ``PROFILES`` (``full`` = the thesis protocol, ``small`` = what
+Each experiment module provides ``PROFILES`` (``thesis`` = the thesis protocol, ``small`` = what
 this project's 2-core machines run, ``tiny`` = smoke tests), ``add_grid_arguments(parser)``,
-``run_grid(args, profile)`` and ``aggregate(results_dir)``.
+``planned_runs(args, profile)``, ``run_grid(args, profile)`` and ``aggregate(results_dir)``.
+
+Before any run starts, ``pebl experiment`` prints the grid's size and an estimate of its time
+(from the wall times of the result files already under ``results/<name>/``). Without
+``--profile`` it prints that plan for the thesis protocol and stops: a days-long grid is never
+started by default.
 """
 
 from __future__ import annotations
@@ -24,8 +29,13 @@ def results_dir(name: str, profile: str, given: str | None) -> Path:
     return Path(given) if given else Path("results") / name / profile
 
 
-PROFILE_HELP = ("full = the thesis protocol (default); medium (MinAtar) / small = what this "
-                "2-core machine runs; tiny = smoke test")
+PROFILE_HELP = ("thesis = the thesis protocol; thesis-steps (MinAtar) = its 75k steps on 5 "
+                "epsilons and 2 seeds; small = what a 2-core machine runs in a session or two; "
+                "tiny = smoke test")
+
+#: seconds per gradient step when no result file of an algorithm exists yet (a PEBL update on
+#: this project's 2-core CPU, one thread: the slowest of the learners)
+FALLBACK_SECONDS_PER_STEP = 0.06
 
 
 def experiment_arguments(p: argparse.ArgumentParser) -> None:
@@ -35,25 +45,61 @@ def experiment_arguments(p: argparse.ArgumentParser) -> None:
         module = importlib.import_module(module_name)
         q = sub.add_parser(name, help=(module.__doc__ or "").strip().splitlines()[0],
                            description=(module.__doc__ or "").strip())
-        q.add_argument("--profile", choices=list(module.PROFILES), default="full",
-                       help=PROFILE_HELP)
+        q.add_argument("--profile", choices=list(module.PROFILES), default=None,
+                       help=PROFILE_HELP + " (required: without it the thesis protocol's "
+                       "plan is printed and nothing runs)")
         module.add_grid_arguments(q)
         q.add_argument("--device", default="cpu")
         speed_arguments(q)
         q.add_argument("--no-progress", action="store_true")
 
 
+def seconds_per_step(name: str) -> dict[str, float]:
+    """Median wall time per gradient step of each algorithm over the result files committed
+    under ``results/<name>/`` (every profile: the estimate of a new grid's time)."""
+    import statistics
+
+    times: dict[str, list[float]] = {}
+    for path in Path("results", name).glob("*/runs/*.json"):
+        try:
+            r = json.loads(path.read_text())
+            times.setdefault(r["algo"], []).append(float(r["wall_time_s"]) / r["gradient_steps"])
+        except (ValueError, KeyError, TypeError, ZeroDivisionError):
+            continue
+    return {algo: statistics.median(t) for algo, t in times.items()}
+
+
+def describe_plan(name: str, runs: list[tuple[Path, str, int]]) -> str:
+    """One line: how many runs, how many are done, and the estimated time of the rest."""
+    rates = seconds_per_step(name)
+    left = [(algo, steps) for path, algo, steps in runs if not path.exists()]
+    hours = sum(rates.get(algo, FALLBACK_SECONDS_PER_STEP) * steps for algo, steps in left) / 3600
+    return (f"{len(runs)} runs, {len(runs) - len(left)} done, {len(left)} to run: about "
+            f"{hours:.1f} hours one after another on this machine (estimate from the wall "
+            f"times in results/{name}/)")
+
+
 def experiment_main(args: argparse.Namespace) -> int:
     module = importlib.import_module(EXPERIMENTS[args.name])
+    if args.profile is None:
+        args.profile = "thesis"
+        args.results = str(results_dir(args.name, args.profile, args.results))
+        plan = describe_plan(args.name, module.planned_runs(args, module.PROFILES["thesis"]))
+        print(f"the thesis protocol: {plan}")
+        raise PeblError(f"no --profile given: choose one of {', '.join(module.PROFILES)} "
+                        "(--profile thesis runs the plan above)")
     args.results = str(results_dir(args.name, args.profile, args.results))
-    module.run_grid(args, module.PROFILES[args.profile])
+    prof = module.PROFILES[args.profile]
+    print(f"pebl experiment {args.name} --profile {args.profile}: "
+          f"{describe_plan(args.name, module.planned_runs(args, prof))}", flush=True)
+    module.run_grid(args, prof)
     print(json.dumps(module.aggregate(Path(args.results))))
     return 0
 
 
 def plot_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("name", choices=list(EXPERIMENTS))
-    p.add_argument("--profile", default="full", help="whose results: " + PROFILE_HELP)
+    p.add_argument("--profile", default="thesis", help="whose results: " + PROFILE_HELP)
     p.add_argument("--results", default=None, help="default: results/<name>/<profile>")
 
 
