@@ -251,28 +251,49 @@ def ensemble_stats_main(args: argparse.Namespace) -> int:
 def train_expert_arguments(p: argparse.ArgumentParser) -> None:
     from pebl.envs.minatar import GAMES
 
-    p.add_argument("--game", required=True, choices=list(GAMES))
+    target = p.add_mutually_exclusive_group(required=True)
+    target.add_argument("--game", choices=list(GAMES), help="MinAtar: an online DQN expert")
+    target.add_argument("--env", metavar="mujoco:TASK",
+                        help="mujoco:<halfcheetah|hopper|walker2d>: online SAC, the expert and "
+                             "medium snapshots of the locomotion data sets")
     p.add_argument("--steps", type=_positive_int, default=1_000_000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--run-dir", required=True)
     p.add_argument("--threads", type=_positive_int, default=1)
+    p.add_argument("--no-progress", action="store_true")
     p.add_argument("--export-to", default=None, metavar="PATH",
-                   help="do not train: export the run's latest checkpoint to an expert file, "
-                        "with its greedy return measured over 100 episodes")
+                   help="MinAtar: do not train: export the run's latest checkpoint to an expert "
+                        "file, with its greedy return measured over 100 episodes")
 
 
 def train_expert_main(args: argparse.Namespace) -> int:
     import torch
 
+    torch.set_num_threads(args.threads)
+    if args.env is not None:
+        from pebl.collect.sac_online import OnlineSACConfig, train_online_sac
+
+        family, _, task = args.env.partition(":")
+        if family != "mujoco":
+            raise PeblError(f"--env {args.env!r}: train-expert --env takes mujoco:<task>; "
+                            "MinAtar experts take --game")
+        if args.export_to:
+            raise PeblError("--export-to is for MinAtar experts; a locomotion run writes its "
+                            "policy files itself (expert.pt, snapshots/)")
+        path = train_online_sac(OnlineSACConfig(task=task, total_steps=args.steps,
+                                                seed=args.seed),
+                                args.run_dir, progress=not args.no_progress)
+        print(f"expert: {path}")
+        return 0
+
     from pebl.collect.dqn_expert import ExpertConfig, export_expert, train_expert
 
-    torch.set_num_threads(args.threads)
     if args.export_to:
         meta = export_expert(args.run_dir, args.game, args.export_to)
         print(json.dumps({k: v for k, v in meta.items() if k != "history"}))
         return 0
     path = train_expert(ExpertConfig(game=args.game, total_steps=args.steps, seed=args.seed),
-                        args.run_dir)
+                        args.run_dir, progress=not args.no_progress)
     print(f"expert: {path}")
     return 0
 

@@ -1,4 +1,4 @@
-"""Environments: MinAtar (discrete) and, later, maze2d and MuJoCo locomotion."""
+"""Environments: MinAtar (discrete), maze2d and MuJoCo locomotion (continuous)."""
 
 from pebl.envs.minatar import DEFAULT_EVAL_STEP_CAP, GAMES, MinAtarEnv, make_minatar
 
@@ -6,11 +6,11 @@ __all__ = ["GAMES", "MinAtarEnv", "make_minatar", "make_env", "env_spaces"]
 
 
 def make_env(env_id: str, max_episode_steps: int | None = None):
-    """Make an evaluation environment from a pebl id: ``minatar:<game>`` or
-    ``maze2d:<umaze|medium|large>[-dense]``.
+    """Make an evaluation environment from a pebl id: ``minatar:<game>``,
+    ``maze2d:<umaze|medium|large>[-dense]`` or ``mujoco:<halfcheetah|hopper|walker2d>``.
 
     ``max_episode_steps=None`` takes the family's evaluation limit: 10 000 steps for MinAtar
-    (which has none of its own), D4RL's 300 / 600 / 800 for maze2d.
+    (which has none of its own), D4RL's 300 / 600 / 800 for maze2d, 1000 for locomotion.
     """
     from pebl.errors import PeblError
 
@@ -22,9 +22,13 @@ def make_env(env_id: str, max_episode_steps: int | None = None):
         from pebl.envs.maze2d import make_maze2d_from_id
 
         return make_maze2d_from_id(name, max_episode_steps)
+    if family == "mujoco":
+        from pebl.envs.locomotion import make_locomotion
+
+        return make_locomotion(name, max_episode_steps)
     raise PeblError(
         f"unknown environment {env_id!r}; valid: minatar:<{'|'.join(GAMES)}>, "
-        "maze2d:<umaze|medium|large>[-dense]"
+        "maze2d:<umaze|medium|large>[-dense], mujoco:<halfcheetah|hopper|walker2d>"
     )
 
 

@@ -1,0 +1,314 @@
+"""Online SAC on MuJoCo locomotion: the expert and medium policies of pebl's D4RL-style data sets.
+
+D4RL's locomotion data came from SAC agents (rlkit) trained online: "expert" is the trained
+agent, "medium" a snapshot at about a third of the expert's return, "medium-replay" the replay
+buffer of the medium agent's own training run, everything it collected until that snapshot.
+pebl regenerates that recipe with pebl's own SAC (``pebl.algos.sac``, the same maths), in its
+online configuration:
+
+* networks: tanh-Gaussian actor and twin critics, MLP 256-256 ReLU (rlkit's and D4RL's);
+* Adam 3e-4 for actor, critics and temperature; batch 256; gamma 0.99; Polyak tau 0.005;
+  squared TD error; no gradient clipping; temperature learnt from 1 towards entropy -|A|;
+* ``random_steps`` (10 000) uniform random actions first, then one update per environment step
+  on a batch drawn uniformly from everything collected so far (the buffer keeps every
+  transition: 1M steps fit, and medium-replay needs them all);
+* every ``eval_every`` steps (10 000): the deterministic policy ``tanh(mean)`` is evaluated
+  over ``eval_episodes`` episodes (10) and its actor saved as a snapshot, so the medium
+  snapshot can be chosen once the expert's return is known.
+
+Exact resume, from files small enough to commit: the run directory holds ``state.pt`` (networks,
+optimizers, random streams, counters, the learning curve: ~3 MB) and ``trajectory.npz``, the
+actions taken and each episode's reset seed (4 bytes per action dimension per step). Written at
+the first episode end after every ``checkpoint_every`` steps; on resume the buffer is rebuilt by
+replaying the logged actions through the environment (MuJoCo is deterministic: the replayed
+rewards must match the logged ones, or the resume is refused), so the run continues bit for bit
+as if never stopped. The same replay regenerates medium-replay from the committed log.
+``history.json`` is the learning curve; ``metrics.csv`` the training metrics; ``snapshots/``
+the actors evaluated inside ``snapshot_window`` (fractions of D4RL's expert reference return),
+where the medium policy is chosen from.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from pebl.algos.sac import SAC, SACConfig
+from pebl.data import Batch
+from pebl.envs.locomotion import TASKS, gym_id, make_locomotion
+from pebl.errors import PeblError
+from pebl.io import atomic_path, load_torch, save_torch, write_json
+from pebl.speed import SpeedOptions
+
+KIND = "pebl-sac-online"
+
+
+@dataclass(frozen=True)
+class OnlineSACConfig:
+    task: str = "hopper"
+    total_steps: int = 1_000_000
+    random_steps: int = 10_000
+    batch_size: int = 256
+    learning_rate: float = 3e-4
+    gamma: float = 0.99
+    tau: float = 0.005
+    hidden: tuple[int, ...] = (256, 256)
+    eval_every: int = 10_000
+    eval_episodes: int = 10
+    checkpoint_every: int = 25_000
+    log_every: int = 1_000
+    snapshot_window: tuple[float, float] = (0.15, 0.6)
+    seed: int = 0
+
+    def validate(self) -> None:
+        if self.task not in TASKS:
+            raise PeblError(f"unknown locomotion task {self.task!r}; choose from "
+                            f"{', '.join(TASKS)}")
+        for name in ("total_steps", "batch_size", "eval_every", "eval_episodes",
+                     "checkpoint_every", "log_every"):
+            if getattr(self, name) <= 0:
+                raise PeblError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.random_steps < 0 or not 0 < self.learning_rate < 1:
+            raise PeblError("random_steps must be >= 0 and learning_rate in (0, 1)")
+        if not 0 < self.gamma <= 1 or not 0 < self.tau <= 1:
+            raise PeblError("gamma and tau must be in (0, 1]")
+
+    def sac_config(self) -> SACConfig:
+        return SACConfig(
+            hidden=self.hidden, actor_hidden=self.hidden, activation="relu",
+            critic_learning_rate=self.learning_rate, actor_learning_rate=self.learning_rate,
+            alpha_learning_rate=self.learning_rate, batch_size=self.batch_size,
+            gamma=self.gamma, tau=self.tau, grad_clip=None, td_loss="mse",
+        )
+
+
+class ReplayBuffer:
+    """Every transition in collection order, as preallocated float32 tensors (never
+    overwritten: medium-replay is its prefix). Not checkpointed: rebuilt from the action log."""
+
+    FIELDS = ("observations", "actions", "rewards", "terminals", "timeouts", "next_observations")
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int) -> None:
+        self.size = 0
+        self.observations = torch.zeros(capacity, obs_dim)
+        self.next_observations = torch.zeros(capacity, obs_dim)
+        self.actions = torch.zeros(capacity, act_dim)
+        self.rewards = torch.zeros(capacity)
+        self.terminals = torch.zeros(capacity)
+        self.timeouts = torch.zeros(capacity)
+
+    def add(self, obs, action, reward, terminal, timeout, next_obs) -> None:
+        i = self.size
+        self.observations[i] = torch.as_tensor(obs)
+        self.actions[i] = action
+        self.rewards[i], self.terminals[i], self.timeouts[i] = reward, terminal, timeout
+        self.next_observations[i] = torch.as_tensor(next_obs)
+        self.size += 1
+
+    def sample(self, batch_size: int, generator: torch.Generator) -> Batch:
+        idx = torch.randint(self.size, (batch_size,), generator=generator)
+        return Batch(obs=self.observations[idx], action=self.actions[idx],
+                     reward=self.rewards[idx], terminal=self.terminals[idx],
+                     next_obs=self.next_observations[idx])
+
+
+def save_policy(path: Path, actor_state: dict, cfg: OnlineSACConfig, meta: dict) -> None:
+    """A locomotion policy file: the actor only (what acting needs), with its provenance."""
+    save_torch(path, {"kind": KIND, "task": cfg.task, "env": gym_id(cfg.task),
+                      "hidden": list(cfg.hidden), "actor": actor_state,
+                      "meta_json": json.dumps({"config": asdict(cfg), **meta})})
+
+
+@torch.no_grad()
+def evaluate_policy(actor, task: str, episodes: int, seed: int) -> list[float]:
+    """Undiscounted returns of the deterministic policy ``tanh(mean)``, one env, in sequence;
+    episode i reset with ``seed + i``."""
+    env = make_locomotion(task)
+    returns = []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + i)
+        total, done = 0.0, False
+        while not done:
+            action = actor.mode(torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0))[0]
+            obs, reward, term, trunc, _ = env.step(action.numpy())
+            total += float(reward)
+            done = term or trunc
+        returns.append(total)
+    env.close()
+    return returns
+
+
+def replay_trajectory(task: str, actions: np.ndarray, seeds: np.ndarray,
+                      buffer: ReplayBuffer | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Step ``task`` through the logged ``actions``, resetting episode e with ``seeds[e]``;
+    fills ``buffer`` (if given) and returns the rewards and the episode returns."""
+    env = make_locomotion(task)
+    rewards = np.zeros(len(actions), dtype=np.float64)
+    returns, episode, total = [], 0, 0.0
+    obs = env.reset(seed=int(seeds[0]))[0] if len(actions) else None
+    for t, action in enumerate(actions):
+        next_obs, reward, term, trunc, _ = env.step(action)
+        rewards[t] = reward
+        total += float(reward)
+        if buffer is not None:
+            buffer.add(obs, torch.from_numpy(action), float(reward), float(term),
+                       float(trunc and not term), next_obs)
+        obs = next_obs
+        if term or trunc:
+            returns.append(total)
+            episode, total = episode + 1, 0.0
+            if t + 1 < len(actions):
+                obs = env.reset(seed=int(seeds[episode]))[0]
+    env.close()
+    return rewards, np.asarray(returns)
+
+
+def train_online_sac(cfg: OnlineSACConfig, run_dir: str | Path, progress: bool = True,
+                     speed: SpeedOptions | None = None) -> Path:
+    """Train (or resume) online SAC; returns the path of the final policy file."""
+    from pebl.envs.scores import reference_returns
+
+    cfg.validate()
+    run_dir = Path(run_dir)
+    state_path, log_path = run_dir / "state.pt", run_dir / "trajectory.npz"
+    config_json = json.dumps(asdict(cfg), sort_keys=True)
+    env = make_locomotion(cfg.task)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    expert_reference = reference_returns(f"mujoco:{cfg.task}")[1]
+    window = [f * expert_reference for f in cfg.snapshot_window]
+
+    torch.manual_seed(cfg.seed)
+    algo = SAC((obs_dim,), act_dim, cfg.sac_config())
+    if speed is not None:
+        algo.set_speed(speed)
+    buffer = ReplayBuffer(cfg.total_steps, obs_dim, act_dim)
+    actions = np.zeros((cfg.total_steps, act_dim), dtype=np.float32)
+    seeds: list[int] = []
+    sample_gen = torch.Generator().manual_seed(cfg.seed + 1)
+    explore_gen = torch.Generator().manual_seed(cfg.seed + 2)
+    step = 0
+    history: list[dict] = []
+    episode_returns: list[float] = []
+
+    if state_path.exists():
+        ck = load_torch(state_path)
+        if ck.get("kind") != KIND or ck.get("config_json") != config_json:
+            raise PeblError(f"{run_dir}: holds a run with another configuration; use another "
+                            "--run-dir")
+        step = int(ck["step"])
+        with np.load(log_path) as log:
+            if len(log["actions"]) != step:
+                raise PeblError(f"{log_path}: {len(log['actions'])} actions for a checkpoint at "
+                                f"step {step}")
+            actions[:step], seeds = log["actions"], log["seeds"].tolist()
+            logged_reward_sum = float(log["reward_sum"])
+        rewards, _ = replay_trajectory(cfg.task, actions[:step], np.asarray(seeds), buffer)
+        replayed = float(np.cumsum(rewards)[-1]) if step else 0.0  # in step order, as logged
+        if replayed != logged_reward_sum:
+            raise PeblError(f"{run_dir}: replaying the logged actions gives other rewards "
+                            f"({replayed:.6f} vs {logged_reward_sum:.6f}): another "
+                            "MuJoCo build or machine; the run cannot resume exactly here")
+        algo.load_state_dict(ck["algo"])
+        sample_gen.set_state(ck["sample_gen"])
+        explore_gen.set_state(ck["explore_gen"])
+        history = json.loads(ck["history_json"])
+        episode_returns = json.loads(ck["episode_returns_json"])
+        if step == cfg.total_steps and (run_dir / "expert.pt").exists():
+            return run_dir / "expert.pt"  # finished
+    else:
+        run_dir.mkdir(parents=True, exist_ok=True)
+
+    def checkpoint() -> None:
+        with atomic_path(log_path) as tmp, tmp.open("wb") as f:
+            np.savez(f, actions=actions[:step], seeds=np.asarray(seeds, dtype=np.int64),
+                     reward_sum=np.float64(reward_sum))
+        save_torch(state_path, {
+            "kind": KIND, "config_json": config_json, "algo": algo.state_dict(),
+            "sample_gen": sample_gen.get_state(), "explore_gen": explore_gen.get_state(),
+            "step": step, "history_json": json.dumps(history),
+            "episode_returns_json": json.dumps(episode_returns),
+        })
+
+    metrics_path = run_dir / "metrics.csv"
+    metrics_rows: list[dict] = []
+    if metrics_path.exists():  # the rows up to the checkpoint (a resumed run redoes the rest,
+        with metrics_path.open() as f:  # identically)
+            metrics_rows = [r for r in csv.DictReader(f) if int(r["step"]) <= step]
+
+    def write_metrics() -> None:
+        if metrics_rows:
+            with atomic_path(metrics_path) as tmp, tmp.open("w", newline="") as f:
+                writer = csv.DictWriter(f, fieldnames=list(metrics_rows[-1]))
+                writer.writeheader()
+                writer.writerows(metrics_rows)
+
+    def reset():
+        seeds.append(int(torch.randint(2**31 - 1, (1,), generator=explore_gen)))
+        return env.reset(seed=seeds[-1])[0]
+
+    # the sum of the rewards in step order (float64): the replay's exactness check
+    reward_sum = logged_reward_sum if step else 0.0
+    obs, ep_return, ended = reset(), 0.0, False
+    next_checkpoint = (step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+    t0 = time.time()
+    bar = tqdm(total=cfg.total_steps, initial=step, disable=not progress,
+               desc=f"sac {cfg.task}", mininterval=2.0)
+    while step < cfg.total_steps:
+        if step < cfg.random_steps:
+            action = torch.rand(act_dim, generator=explore_gen) * 2 - 1
+        else:
+            with torch.no_grad():
+                mean, log_std = algo.actor(torch.as_tensor(obs, dtype=torch.float32)[None])
+                noise = torch.randn(act_dim, generator=explore_gen)
+                action = torch.tanh(mean[0] + log_std[0].exp() * noise)
+        actions[step] = action.numpy()
+        next_obs, reward, term, trunc, _ = env.step(actions[step])
+        ended = term or trunc
+        buffer.add(obs, action, float(reward), float(term), float(trunc and not term), next_obs)
+        reward_sum += float(reward)
+        obs, ep_return, step = next_obs, ep_return + float(reward), step + 1
+
+        if step > cfg.random_steps:
+            metrics = algo.update(buffer.sample(cfg.batch_size, sample_gen))
+            if step % cfg.log_every == 0:
+                metrics_rows.append({"step": step, **{k: float(v) for k, v in metrics.items()}})
+        if step % cfg.eval_every == 0 or step == cfg.total_steps:
+            returns = evaluate_policy(algo.actor, cfg.task, cfg.eval_episodes,
+                                      seed=1_000_000 + step)
+            recent = episode_returns[-10:]
+            history.append({
+                "step": step, "eval_return_mean": float(np.mean(returns)),
+                "eval_return_std": float(np.std(returns)),
+                "train_return_last10": float(np.mean(recent)) if recent else None,
+                "episodes": len(episode_returns), "elapsed_s": round(time.time() - t0, 1),
+            })
+            if window[0] <= history[-1]["eval_return_mean"] <= window[1]:
+                save_policy(run_dir / "snapshots" / f"step{step:07d}.pt",
+                            algo.actor.state_dict(), cfg, {"step": step, "eval": history[-1]})
+            bar.write(json.dumps(history[-1]))
+            write_json(run_dir / "history.json", history)
+            write_metrics()
+        if term or trunc:
+            episode_returns.append(ep_return)
+            if step >= next_checkpoint:  # before the reset: a resumed run draws its seed anew
+                checkpoint()
+                write_metrics()
+                next_checkpoint = (step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+            obs, ep_return = reset(), 0.0
+        bar.update(1)
+    bar.close()
+    if ended:
+        seeds.pop()  # the reset after the last step started no logged episode
+    checkpoint()
+    write_metrics()
+    final = run_dir / "expert.pt"
+    save_policy(final, algo.actor.state_dict(), cfg,
+                {"step": step, "eval": history[-1] if history else None})
+    return final
