@@ -85,3 +85,95 @@ def test_changed_configuration_is_refused_on_resume(tmp_path):
     other = OnlineSACConfig(**{**TINY.__dict__, "learning_rate": 1e-3})
     with pytest.raises(PeblError, match="another configuration"):
         train_online_sac(other, tmp_path, progress=False)
+
+
+# --------------------------------------------------------------------------- data-set recipe
+def _policy_dir(tmp_path, task="hopper", steps=(1000, 2000)):
+    """A run directory with expert.pt and medium.pt written by the collector's own code."""
+    from pebl.collect.sac_online import save_policy
+    from pebl.nets.policies import SquashedGaussianActor
+
+    cfg = OnlineSACConfig(task=task, hidden=(16, 16))
+    torch.manual_seed(0)
+    for name, step in zip(("medium", "expert"), steps, strict=True):
+        actor = SquashedGaussianActor(11 if task == "hopper" else 17,
+                                      3 if task == "hopper" else 6, (16, 16), "relu")
+        save_policy(tmp_path / f"{name}.pt", actor.state_dict(), cfg, {"step": step})
+    return tmp_path
+
+
+def test_sampled_data_set_follows_d4rls_recipe(tmp_path):
+    from pebl.collect.locomotion import generate_locomotion, load_actor
+    from pebl.envs.scores import normalized_score
+
+    run = _policy_dir(tmp_path)
+    data = generate_locomotion("hopper-expert", seed=3, policy_dir=run, size=3000,
+                               progress=False)
+    ends = (data.terminals | data.timeouts).numpy()
+    assert 2000 < len(data) <= 3000 and ends[-1]  # complete episodes only, at most `size`
+    assert not (data.terminals & data.timeouts).any()  # a fall or a time limit, never both
+    assert data.terminals.any()  # a random hopper falls
+    # consecutive rows chain within an episode: s' of row t is s of row t+1
+    inside = ~ends[:-1]
+    assert torch.equal(data.next_observations[:-1][torch.from_numpy(inside)],
+                       data.observations[1:][torch.from_numpy(inside)])
+    # actions are sampled from the stochastic policy, not its mode tanh(mean)
+    actor, _ = load_actor(run / "expert.pt")
+    with torch.no_grad():
+        mode = actor.mode(data.observations[:100])
+    assert (data.actions[:100] - mode).abs().mean() > 0.05
+    assert data.actions.abs().max() <= 1.0
+    attrs = data.attrs
+    assert attrs["env"] == "mujoco:hopper" and attrs["env_version"] == "Hopper-v4"
+    assert attrs["seed"] == 3 and attrs["policy"].endswith("expert.pt")
+    assert len(attrs["policy_sha256"]) == 64
+    assert attrs["normalized_score"] == pytest.approx(
+        normalized_score("mujoco:hopper", attrs["episode_return_mean"]))
+    # same seed, same data; another seed, other data
+    again = generate_locomotion("hopper-expert", seed=3, policy_dir=run, size=3000,
+                                progress=False)
+    assert torch.equal(again.actions, data.actions)
+    other = generate_locomotion("hopper-expert", seed=4, policy_dir=run, size=3000,
+                                progress=False)
+    assert not torch.equal(other.actions[:50], data.actions[:50])
+
+
+def test_normalisation_uses_d4rls_reference_returns():
+    from pebl.envs.scores import normalized_score
+
+    assert normalized_score("mujoco:hopper", 3234.3) == pytest.approx(100.0)
+    assert normalized_score("mujoco:hopper", -20.272305) == pytest.approx(0.0)
+    assert normalized_score("mujoco:halfcheetah", 12135.0) == pytest.approx(100.0)
+    assert normalized_score("mujoco:walker2d", (1.629008 + 4592.3) / 2) == pytest.approx(50.0)
+
+
+def test_medium_replay_is_the_runs_own_transitions_replayed(tmp_path):
+    from pebl.collect.locomotion import generate_locomotion
+    from pebl.collect.sac_online import save_policy
+    from pebl.nets.policies import SquashedGaussianActor
+
+    train_online_sac(TINY, tmp_path, progress=False)  # writes trajectory.npz for 900 steps
+    actor = SquashedGaussianActor(11, 3, (16, 16), "relu")
+    save_policy(tmp_path / "medium.pt", actor.state_dict(), TINY, {"step": 600})
+    data = generate_locomotion("hopper-medium-replay", seed=0, policy_dir=tmp_path,
+                               progress=False)
+    log = np.load(tmp_path / "trajectory.npz")
+    assert len(data) <= 600 and (data.terminals | data.timeouts)[-1]
+    np.testing.assert_array_equal(data.actions.numpy(), log["actions"][: len(data)])
+
+
+def test_make_data_cli_refuses_bad_names_and_paths(tmp_path, capsys):
+    from pebl.cli import main
+
+    assert main(["make-data", "--env", "mujoco:ant-medium", "--out", str(tmp_path / "x")]) == 2
+    assert "unknown locomotion data set" in capsys.readouterr().err
+    assert main(["make-data", "--env", "mujoco:hopper-expert", "--out", str(tmp_path)]) == 2
+    assert "is a directory" in capsys.readouterr().err
+    run = _policy_dir(tmp_path / "run")
+    out = tmp_path / "d.hdf5"
+    assert main(["make-data", "--env", "mujoco:hopper-expert", "--steps", "1500", "--seed", "1",
+                 "--policy-dir", str(run), "--out", str(out)]) == 0
+    from pebl.data import load_hdf5
+
+    loaded = load_hdf5(out)
+    assert loaded.attrs["dataset"] == "hopper-expert" and len(loaded) <= 1500

@@ -37,16 +37,34 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def check_output_path(path: str | Path) -> None:
+    """Refuse, before any work, an output path that is a directory or whose parent is a file."""
+    path = Path(path)
+    if path.is_dir():
+        raise PeblError(f"--out {path}: is a directory")
+    parent = path.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise PeblError(f"--out {path}: {parent} is not a directory")
+
+
 # --------------------------------------------------------------------------- make-data
 def make_data_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--env", required=True,
-                   help="minatar:<game> (epsilon-greedy expert play) or "
-                        "maze2d:<umaze|medium|large>[-dense] (the D4RL planner recipe)")
+                   help="minatar:<game> (epsilon-greedy expert play), "
+                        "maze2d:<umaze|medium|large>[-dense] (the D4RL planner recipe) or "
+                        "mujoco:<halfcheetah|hopper|walker2d>-<random|medium|medium-replay|"
+                        "expert> (D4RL's locomotion recipe from pebl's SAC runs)")
     p.add_argument("--epsilon", type=_float_in_unit, default=None, help="MinAtar: required")
     p.add_argument("--steps", type=_positive_int, default=None,
-                   help="default: MinAtar 50 000; maze2d 1M / 2M / 4M (umaze / medium / large)")
+                   help="default: MinAtar 50 000; maze2d 1M / 2M / 4M (umaze / medium / large); "
+                        "locomotion 1M")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--expert", default=BUILTIN, help="MinAtar expert file, or 'builtin'")
+    p.add_argument("--policy-dir", default=None,
+                   help="locomotion: the SAC run's directory with expert.pt, medium.pt and "
+                        "trajectory.npz (default: results/locomotion/experts/<task>)")
     p.add_argument("--out", required=True, help="output HDF5 file")
     p.add_argument("--no-compress", action="store_true", help="write without gzip")
 
@@ -84,9 +102,18 @@ def make_data_main(args: argparse.Namespace) -> int:
         maze, reward_type = parse_maze2d_name(name)
         data = make_maze2d_dataset(maze, args.steps or DEFAULT_STEPS[maze], args.seed, args.out,
                                    reward_type, progress=True)
+    elif family == "mujoco":
+        from pebl.collect.locomotion import DEFAULT_SIZE, generate_locomotion, parse_locomotion_name
+        from pebl.data import save_hdf5
+
+        task, _ = parse_locomotion_name(name)
+        check_output_path(args.out)
+        policy_dir = args.policy_dir or f"results/locomotion/experts/{task}"
+        data = generate_locomotion(name, args.seed, policy_dir, args.steps or DEFAULT_SIZE)
+        save_hdf5(data, args.out, compression=None if args.no_compress else "gzip")
     else:
         raise PeblError(f"unknown environment {args.env!r}; valid: minatar:<game>, "
-                        "maze2d:<umaze|medium|large>[-dense]")
+                        "maze2d:<umaze|medium|large>[-dense], mujoco:<task>-<kind>")
     print(json.dumps({"out": args.out, **data.attrs}, default=str))
     return 0
 

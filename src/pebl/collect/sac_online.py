@@ -311,4 +311,27 @@ def train_online_sac(cfg: OnlineSACConfig, run_dir: str | Path, progress: bool =
     final = run_dir / "expert.pt"
     save_policy(final, algo.actor.state_dict(), cfg,
                 {"step": step, "eval": history[-1] if history else None})
+    select_medium(run_dir)
     return final
+
+
+def select_medium(run_dir: str | Path, fraction: float = 1 / 3) -> Path | None:
+    """Copy the snapshot whose evaluated return is closest to ``fraction`` of the expert's
+    (the final evaluation) to ``medium.pt``; None if no snapshot was kept."""
+    import shutil
+
+    run_dir = Path(run_dir)
+    history = json.loads((run_dir / "history.json").read_text())
+    target = fraction * history[-1]["eval_return_mean"]
+    by_step = {h["step"]: h["eval_return_mean"] for h in history}
+    snapshots = sorted((run_dir / "snapshots").glob("step*.pt"))
+    if not snapshots:
+        return None
+    best = min(snapshots, key=lambda p: abs(by_step[int(p.stem[4:])] - target))
+    with atomic_path(run_dir / "medium.pt") as tmp:
+        shutil.copyfile(best, tmp)
+    write_json(run_dir / "medium.json", {
+        "snapshot": best.name, "step": int(best.stem[4:]),
+        "eval_return_mean": by_step[int(best.stem[4:])], "expert_return": history[-1][
+            "eval_return_mean"], "target_fraction": fraction, "target_return": target})
+    return run_dir / "medium.pt"
