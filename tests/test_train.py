@@ -12,7 +12,8 @@ import pytest
 import torch
 from conftest import TINY_PEBL
 
-SPEC_KEYS = {"algo", "env", "dataset", "seed", "gradient_steps", "episodes", "return_mean",
+# The result file's required top-level keys (docs/results-layout.md).
+RESULT_KEYS = {"algo", "env", "dataset", "seed", "gradient_steps", "episodes", "return_mean",
              "return_std", "normalized_score", "overestimation", "command", "config",
              "versions", "machine", "wall_time_s"}
 
@@ -57,7 +58,7 @@ def test_sigkill_then_rerun_resumes_to_identical_result(tiny_dataset_file, tmp_p
     for name in pa:
         assert torch.equal(pa[name], pb[name]), name
     assert (straight / "metrics.csv").read_text() == (killed / "metrics.csv").read_text()
-    assert set(a) >= SPEC_KEYS
+    assert set(a) >= RESULT_KEYS
     assert a["dataset"]["epsilon"] == 0.5 and a["dataset"]["size"] == 1000
     assert a["overestimation"]["lower_bound"] <= a["overestimation"]["mean"]
     assert list((straight / "tb").glob("events.out.tfevents.*"))

@@ -63,6 +63,10 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("evaluate", "evaluate a trained policy", "pebl.commands:evaluate"),
     ("ensemble-stats", "a trained ensemble's spread on a data set: data vs policy (vs other) "
      "actions", "pebl.commands:ensemble_stats"),
+    ("predict", "a trained policy's actions, values, uncertainty and OOD flags for an .npy "
+     "batch of observations (no environment)", "pebl.predict:predict"),
+    ("export", "export a trained policy as TorchScript or ONNX (outputs: action, mean, std, "
+     "lower bound, OOD flag)", "pebl.export:export"),
     ("train-expert", "train an online DQN expert for a MinAtar game (resumable)",
      "pebl.commands:train_expert"),
     ("experiment", "run a thesis experiment grid (minatar, maze2d) and aggregate it",

@@ -149,7 +149,9 @@ def train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--algo", required=True, choices=list(REGISTRY))
     p.add_argument("--dataset", required=True,
                    help="pebl HDF5 file, d4rl:<file.hdf5> or minari:<dataset id>")
-    p.add_argument("--env", default=None, help="evaluation env (default: from the data set)")
+    p.add_argument("--env", default=None,
+                   help="evaluation env (default: the data set's); 'none': train without a "
+                        "simulator (no evaluation; offline metrics on held-out data instead)")
     p.add_argument("--run-dir", required=True, help="checkpoints, logs and result.json go here")
     p.add_argument("--steps", type=_positive_int, default=75_000)
     p.add_argument("--seed", type=int, default=0)
@@ -157,6 +159,9 @@ def train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eval-every", type=int, default=0, help="steps; 0 = final evaluation only")
     p.add_argument("--checkpoint-every", type=_positive_int, default=5_000)
     p.add_argument("--log-every", type=_positive_int, default=500)
+    p.add_argument("--holdout-fraction", type=float, default=0.05,
+                   help="without an env: the fraction of transitions in [0, 1) held out of "
+                        "training for the offline metrics (at most 10 000; 0: none)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--set", action="append", metavar="NAME=VALUE",
                    help="override an algorithm setting, e.g. --set heads=15 (repeatable)")
@@ -193,9 +198,8 @@ def run_training(algo: str, dataset: str | Path, run_dir: str | Path, train_cfg,
     _, config_cls, _ = algos.lookup(algo)
     config = with_overrides(config_cls(), overrides)
     data = load_dataset(dataset)
-    env_id = env or data.attrs.get("env")
-    if not env_id:
-        raise PeblError(f"{dataset}: no 'env' in its metadata; pass --env")
+    # No env named anywhere, or --env none: train without a simulator (pebl.train, NO_ENV).
+    env_id = env or data.attrs.get("env") or None
     return train(algo, config, data, env_id, run_dir, train_cfg, dataset_info(dataset, data))
 
 
@@ -218,10 +222,18 @@ def train_main(args: argparse.Namespace) -> int:
                       eval_every=args.eval_every, checkpoint_every=args.checkpoint_every,
                       log_every=args.log_every, device=args.device,
                       progress=not args.no_progress, compile=args.compile,
-                      precision=args.precision)
+                      precision=args.precision, holdout_fraction=args.holdout_fraction)
     result = run_training(args.algo, args.dataset, args.run_dir, cfg,
                           parse_assignments(args.set), args.env)
-    print_result(result)
+    if result["return_mean"] is None:  # no environment: the offline metrics stand in
+        m = result.get("offline_metrics") or {}
+        parts = [f"{result['algo']}: no evaluation (no environment)"]
+        for key in ("td_error_abs_mean", "sigma_data_actions", "initial_value_mean"):
+            if m.get(key) is not None:
+                parts.append(f"{key} {m[key]:.4g}")
+        print(", ".join(parts))
+    else:
+        print_result(result)
     print(f"result: {Path(args.run_dir) / 'result.json'}")
     return 0
 

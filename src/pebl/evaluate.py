@@ -4,9 +4,9 @@ Episode ``i`` always runs on an environment reset with seed ``seed + i``, whiche
 ``num_envs`` parallel environments it lands on, so results do not depend on ``num_envs``.
 The policy is queried once per lockstep for all live environments (one batched forward).
 
-Over-estimation (SPEC §8): before each episode the agent's own estimate of Q(s0, pi(s0)) is
-recorded (ensemble mean and lower bound for PEBL); after the episode its discounted return G0 is
-computed; over-estimation = mean over episodes of (estimate - G0).
+Over-estimation (docs/results-layout.md): before each episode the agent's own estimate of
+Q(s0, pi(s0)) is recorded (ensemble mean and lower bound for PEBL); after the episode its
+discounted return G0 is computed; over-estimation = mean over episodes of (estimate - G0).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Execution options for the heavy part of an update: ``torch.compile`` and bfloat16 autocast.
 
 Both change floating-point rounding, so both are options (off by default: the default update is
-the exact float32 algorithm of SPEC §3-4). ``benchmarks/validate_speed.py`` measures how far
+the exact float32 algorithm of docs/method.md). ``benchmarks/validate_speed.py`` measures how far
 each option moves one update's numbers from the float32 eager reference, and
 ``results/speed`` records short training runs with each option.
 

@@ -7,6 +7,16 @@ Resuming is exact: a checkpoint holds the algorithm (networks, optimizers, count
 sampler's generator and the global torch RNG, so a run killed at any point and rerun with the
 same command ends with the same numbers as an uninterrupted run (on the same machine, CPU).
 Evaluation uses its own seeds and never touches the training random streams.
+
+Without an environment (``env_id`` None or ``"none"``: a data set from a system there is no
+simulator of) the loop is the same, but returns cannot be measured: a seeded sample of the
+data (``holdout_fraction``) is held out of training, and offline metrics on it stand in for
+evaluation (``pebl.offline``), in ``learning_curve`` and ``offline_metrics``; ``return_mean``
+is null and ``evaluation_skipped`` says why. Observation shape and action set then come from
+the data set (discrete: its largest action + 1, or ``attrs["n_actions"]``).
+
+Every run ends with ``policy.pt`` (``pebl.policy``): the inference state only, and the
+ensemble's out-of-distribution threshold, calibrated on the training data.
 """
 
 from __future__ import annotations
@@ -23,7 +33,7 @@ from typing import Any
 import torch
 from tqdm import tqdm
 
-from pebl import algos
+from pebl import algos, offline
 from pebl.config import to_dict
 from pebl.data import Sampler, Transitions, bootstrap_masks
 from pebl.envs import env_spaces, make_env
@@ -31,10 +41,21 @@ from pebl.envs.scores import normalized_score
 from pebl.errors import PeblError
 from pebl.evaluate import evaluate
 from pebl.io import atomic_path, load_torch, save_torch, write_json
+from pebl.policy import (
+    inference_module,
+    policy_description,
+    read_algorithm,
+    sigma_calibration,
+    write_policy_file,
+)
 from pebl.provenance import command_line, machine_info, package_versions
 from pebl.speed import SpeedOptions, keep_freed_memory
 
 CHECKPOINT_FORMAT = "pebl-checkpoint-v1"
+#: the ``env_id`` (and ``pebl train --env``) of a run without a simulator
+NO_ENV = "none"
+NO_ENV_REASON = ("no environment (the data set names none, or --env none): returns cannot be "
+                 "measured; offline metrics on held-out data stand in (offline_metrics)")
 
 
 @dataclass(frozen=True)
@@ -44,7 +65,7 @@ class TrainConfig:
     checkpoint_every: int = 5_000
     eval_every: int = 0  # 0: evaluate only the final policy
     eval_episodes_during: int = 10
-    eval_episodes: int = 250  # final evaluation (SPEC: 250 for MinAtar)
+    eval_episodes: int = 250  # final evaluation (thesis §7.1: 250 for MinAtar)
     eval_num_envs: int = 16
     eval_step_cap: int | None = None  # None: the env family's limit (MinAtar 10 000, maze2d D4RL's)
     seed: int = 0
@@ -54,6 +75,9 @@ class TrainConfig:
     # Speed options (pebl.speed; they change rounding, so they are off by default):
     compile: bool = False  # torch.compile the update's forward maths
     precision: str = "float32"  # "bf16": bfloat16 autocast, targets and losses in float32
+    # Runs without an environment only: the fraction of transitions held out of training for
+    # the offline metrics (at least 1, at most pebl.offline.HOLDOUT_CAP; 0: none held out).
+    holdout_fraction: float = 0.05
 
 
 # Settings that do not change the numbers, or (speed options) that are named in a run's
@@ -61,7 +85,8 @@ class TrainConfig:
 # The final evaluation's episode count is one of them: a finished run asked for more episodes
 # re-evaluates its saved final policy (``_reevaluate``) instead of training again.
 _NOT_IN_IDENTITY = ("progress", "eval_episodes")
-_IN_IDENTITY_WHEN_SET = {k: getattr(TrainConfig(), k) for k in ("compile", "precision")}
+_IN_IDENTITY_WHEN_SET = {k: getattr(TrainConfig(), k)
+                         for k in ("compile", "precision", "holdout_fraction")}
 
 
 def run_identity_config(cfg: TrainConfig) -> dict[str, Any]:
@@ -111,13 +136,10 @@ def _eval_seed(seed: int, step: int) -> int:
 def _check_compatible(algo_name: str, data: Transitions, env_id: str,
                       obs_shape: tuple[int, ...], n_actions: int) -> None:
     """One-line errors for an algorithm, data set and environment that do not fit together."""
-    _, _, kind = algos.lookup(algo_name)
     if tuple(data.obs_shape) != tuple(obs_shape):
         raise PeblError(f"data set observations have shape {tuple(data.obs_shape)}, env "
                         f"{env_id} has {tuple(obs_shape)}")
-    if (kind == "discrete") != data.is_discrete:
-        have = "discrete" if data.is_discrete else "continuous"
-        raise PeblError(f"{algo_name} is for {kind} actions but the data set's are {have}")
+    _check_kind(algo_name, data)
     if data.is_discrete:
         low, high = int(data.actions.min()), int(data.actions.max())
         if low < 0 or high >= n_actions:
@@ -126,6 +148,29 @@ def _check_compatible(algo_name: str, data: Transitions, env_id: str,
     elif data.actions.shape[1] != n_actions:
         raise PeblError(f"data set actions have dimension {data.actions.shape[1]}; env "
                         f"{env_id} has {n_actions}")
+
+
+def _check_kind(algo_name: str, data: Transitions) -> None:
+    _, _, kind = algos.lookup(algo_name)
+    if (kind == "discrete") != data.is_discrete:
+        have = "discrete" if data.is_discrete else "continuous"
+        raise PeblError(f"{algo_name} is for {kind} actions but the data set's are {have}")
+
+
+def data_spaces(data: Transitions) -> tuple[tuple[int, ...], int]:
+    """Observation shape and action size of a data set, for a run without an environment:
+    discrete, ``attrs["n_actions"]`` when given (it must cover the data) or the largest
+    action + 1; continuous, the action dimension (actions in [-1, 1])."""
+    if not data.is_discrete:
+        return tuple(data.obs_shape), int(data.actions.shape[1])
+    needed = int(data.actions.max()) + 1 if len(data) else 1
+    stated = data.attrs.get("n_actions")
+    if stated is None:
+        return tuple(data.obs_shape), needed
+    if not isinstance(stated, int) or stated < needed:
+        raise PeblError(f"data set metadata n_actions={stated!r} does not cover its actions "
+                        f"(0..{needed - 1})")
+    return tuple(data.obs_shape), stated
 
 
 def _finite(metrics: dict[str, float]) -> str | None:
@@ -169,16 +214,21 @@ def train(
     algo_name: str,
     algo_config: Any,
     data: Transitions,
-    env_id: str,
+    env_id: str | None,
     run_dir: str | Path,
     cfg: TrainConfig,
     dataset_info: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Train ``algo_name`` offline on ``data``; evaluate on ``env_id``; return the result dict.
 
-    Rerunning with the same arguments resumes from ``run_dir/checkpoint.pt``; a finished run
-    returns its stored ``result.json``.
+    ``env_id`` None (or ``"none"``): no evaluation; offline metrics on held-out data instead
+    (module docstring). Rerunning with the same arguments resumes from
+    ``run_dir/checkpoint.pt``; a finished run returns its stored ``result.json``.
     """
+    if env_id in (None, "", NO_ENV):
+        env_id = None
+    if not 0.0 <= cfg.holdout_fraction < 1.0:
+        raise PeblError(f"holdout_fraction must be in [0, 1), got {cfg.holdout_fraction}")
     if cfg.checkpoint_every % cfg.log_every:
         raise PeblError("checkpoint_every must be a multiple of log_every")
     if cfg.eval_every and cfg.eval_every % cfg.log_every:
@@ -197,14 +247,24 @@ def train(
     if result_path.exists():
         stored = json.loads(result_path.read_text())
         if same_identity(stored.get("identity"), identity, config_defaults):
-            if stored.get("episodes") != cfg.eval_episodes:
+            if env_id is not None and stored.get("episodes") != cfg.eval_episodes:
                 stored = _reevaluate(stored, run_dir / "policy.pt", cfg)
                 write_json(result_path, stored)
             return stored
         raise PeblError(f"{run_dir} holds a finished run with other settings; use a new --run-dir")
 
-    obs_shape, n_actions = env_spaces(env_id)
-    _check_compatible(algo_name, data, env_id, obs_shape, n_actions)
+    held, initial_obs, held_out, full_size = None, None, False, len(data)
+    if env_id is None:
+        _check_kind(algo_name, data)
+        obs_shape, n_actions = data_spaces(data)
+        train_rows, held_rows = offline.holdout_split(len(data), cfg.holdout_fraction, cfg.seed)
+        starts = offline.thin(offline.episode_starts(data), offline.INITIAL_STATES_CAP)
+        initial_obs = data.observations[starts]
+        if len(held_rows):
+            held, data = data.subset(held_rows), data.subset(train_rows)
+    else:
+        obs_shape, n_actions = env_spaces(env_id)
+        _check_compatible(algo_name, data, env_id, obs_shape, n_actions)
     device = cfg.device
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise PeblError("device cuda requested but CUDA is not available")
@@ -216,6 +276,13 @@ def train(
     algo = algos.build(algo_name, obs_shape, n_actions, algo_config, device=device)
     algo.set_speed(speed)
     data = data.to(device)
+    if env_id is None:
+        # No rows held out (holdout_fraction 0): the TD error is measured on a fixed sample of
+        # the training data instead, and result.json says so (td_held_out: false).
+        held_out = held is not None
+        if held is None:
+            held = data.subset(offline.thin(torch.arange(len(data)), offline.HOLDOUT_CAP))
+        held, initial_obs = held.to(device), initial_obs.to(device)
     masks = None
     if algo.mask_heads:
         masks = bootstrap_masks(len(data), algo.mask_heads, algo.mask_prob, cfg.seed).to(device)
@@ -252,10 +319,21 @@ def train(
     def make_eval_env():
         return make_env(env_id, max_episode_steps=cfg.eval_step_cap)
 
+    gamma = float(getattr(algo_config, "gamma", 0.99))
+
+    def offline_eval() -> dict[str, Any]:
+        return offline.offline_metrics(algo, held, initial_obs, gamma, held_out)
+
+    # A checkpoint states its spaces too, so pebl.load_policy reads one even without an env.
+    spaces_json = json.dumps(policy_description(
+        algo_name, obs_shape, n_actions, data.is_discrete,
+        str(data.observations.dtype).removeprefix("torch."), False, None))
+
     def checkpoint() -> None:
         save_torch(ckpt_path, {
             "format": CHECKPOINT_FORMAT,
             "identity_json": json.dumps(identity),
+            "policy_json": spaces_json,
             "step": step,
             "algorithm": algo.state_dict(),
             "sampler": sampler.state_dict(),
@@ -293,29 +371,46 @@ def train(
                     writer.add_scalar(f"train/{key}", value, step)
             bar.set_postfix({k: f"{v:.3g}" for k, v in list(row.items())[:3]})
         if cfg.eval_every and step % cfg.eval_every == 0 and step < cfg.steps:
-            ev = evaluate(algo, make_eval_env, cfg.eval_episodes_during, _eval_seed(cfg.seed, step),
-                          cfg.eval_num_envs, gamma=float(getattr(algo_config, "gamma", 0.99)))
-            ev = ev.summary()
-            history.append({"step": step, **ev})
-            if writer is not None:
-                writer.add_scalar("eval/return_mean", ev["return_mean"], step)
+            if env_id is None:
+                ev = offline_eval()
+                history.append({"step": step, **ev})
+                if writer is not None:
+                    _log_offline(writer, ev, step)
+            else:
+                ev = evaluate(algo, make_eval_env, cfg.eval_episodes_during,
+                              _eval_seed(cfg.seed, step), cfg.eval_num_envs, gamma=gamma).summary()
+                history.append({"step": step, **ev})
+                if writer is not None:
+                    writer.add_scalar("eval/return_mean", ev["return_mean"], step)
         if step % cfg.checkpoint_every == 0 or step == cfg.steps:
             checkpoint()  # the last one too: a kill during the final evaluation loses no steps
     bar.close()
 
-    summary = _final_evaluation(algo, env_id, cfg.seed, cfg)
-    history = [*history, {"step": step, **summary, "final": True}]
-    if writer is not None:
-        writer.add_scalar("eval/return_mean", summary["return_mean"], step)
-        writer.close()
-    save_torch(run_dir / "policy.pt", {
-        "format": CHECKPOINT_FORMAT + "-policy",
-        "identity_json": json.dumps(identity),
-        "algorithm": algo.state_dict(),
-    })
+    module = inference_module(algo)  # shares the algorithm's networks
+    calibration = sigma_calibration(module, data.observations, data.actions, cfg.seed)
+    if env_id is None:
+        summary = offline_eval()
+        if calibration is not None:
+            module.sigma_threshold.fill_(calibration["sigma_threshold"])
+            summary["ood_fraction"] = _ood_fraction(module, held)
+            summary["sigma_threshold"] = calibration["sigma_threshold"]
+        history = [*history, {"step": step, **summary, "final": True}]
+        if writer is not None:
+            _log_offline(writer, summary, step)
+            writer.close()
+    else:
+        summary = _final_evaluation(algo, env_id, cfg.seed, cfg)
+        history = [*history, {"step": step, **summary, "final": True}]
+        if writer is not None:
+            writer.add_scalar("eval/return_mean", summary["return_mean"], step)
+            writer.close()
+    obs_dtype = str(data.observations.dtype).removeprefix("torch.")
+    write_policy_file(run_dir / "policy.pt", algo, algo_name, identity, policy_description(
+        algo_name, obs_shape, n_actions, data.is_discrete, obs_dtype, module.ensemble,
+        calibration))
     wall = wall_before + (time.time() - t0)
     info = dict(dataset_info or {})
-    info.setdefault("size", len(data))
+    info.setdefault("size", full_size)
     for key in ("name", "epsilon", "seed", "env"):
         if key in data.attrs:
             info.setdefault(key, data.attrs[key])
@@ -325,8 +420,8 @@ def train(
         "dataset": info,
         "seed": cfg.seed,
         "gradient_steps": step,
-        **_final_fields(env_id, summary),
-        "eval_step_cap": make_eval_env().max_episode_steps,
+        **(_final_fields(env_id, summary) if env_id is not None else _offline_fields(summary)),
+        "eval_step_cap": make_eval_env().max_episode_steps if env_id is not None else None,
         "learning_curve": history,
         "command": command_line(),
         "config": to_dict(algo_config),
@@ -340,6 +435,35 @@ def train(
     if ckpt_path.exists():
         ckpt_path.unlink()  # the run is complete; policy.pt and result.json remain
     return result
+
+
+def _log_offline(writer: Any, metrics: dict[str, Any], step: int) -> None:
+    for key, value in metrics.items():
+        if isinstance(value, float):
+            writer.add_scalar(f"offline/{key}", value, step)
+
+
+@torch.no_grad()
+def _ood_fraction(module: Any, held: Transitions) -> float:
+    """Fraction of the held-out states that the policy flags (at its own chosen action)."""
+    flags = [module(obs.to(torch.float32))[4] for obs in held.observations.split(4096)]
+    return float(torch.cat(flags).float().mean()) if flags else float("nan")
+
+
+def _offline_fields(metrics: dict[str, Any]) -> dict[str, Any]:
+    """The result fields of a run without an environment: no episodes, no returns; why; and
+    the offline metrics that stand in (``pebl.offline``)."""
+    return {
+        "episodes": None,
+        "return_mean": None,
+        "return_std": None,
+        "normalized_score": None,
+        "overestimation": None,
+        "episode_length_mean": None,
+        "truncated_episodes": None,
+        "evaluation_skipped": NO_ENV_REASON,
+        "offline_metrics": {k: v for k, v in metrics.items() if k != "final"},
+    }
 
 
 def _final_evaluation(algo: Any, env_id: str, seed: int, cfg: TrainConfig) -> dict[str, Any]:
@@ -387,22 +511,20 @@ def _reevaluate(stored: dict, policy_path: Path, cfg: TrainConfig) -> dict:
     }
 
 
-def load_policy(path: str | Path, device: str = "cpu"):
-    """Rebuild a trained algorithm from ``policy.pt`` (or a training checkpoint)."""
-    from pebl.config import from_dict
+def load_policy(path: str | Path, device: str = "cpu", need_env: bool = True):
+    """Rebuild a trained algorithm from ``policy.pt`` (either format) or a training
+    checkpoint, with its inference state loaded (``pebl.policy``: targets and optimizers keep
+    their initial values, so the result acts and values but is not for training more).
+    Returns ``(algo, identity)``. For deployment, ``pebl.load_policy`` gives a
+    :class:`pebl.policy.Policy` instead.
 
-    blob = load_torch(path, "policy")
-    if not isinstance(blob, dict) or not str(blob.get("format", "")).startswith(CHECKPOINT_FORMAT):
-        raise PeblError(f"policy {path}: not a pebl policy or checkpoint file")
-    identity = json.loads(blob["identity_json"])
-    cls, config_cls, _ = algos.lookup(identity["algo"])
-    config = from_dict(config_cls, identity["config"])
-    obs_shape, n_actions = env_spaces(identity["env"])
-    algo = cls(obs_shape, n_actions, config, device=device)
-    try:
-        algo.load_state_dict(blob["algorithm"])
-    except (KeyError, RuntimeError) as exc:
-        raise PeblError(f"policy {path}: weights do not match the algorithm ({exc})") from None
+    ``need_env``: the caller uses ``identity["env"]`` (evaluate, ensemble-stats,
+    uncertainty-map), so a policy trained without an environment is refused in one line."""
+    algo, identity, _ = read_algorithm(path, device)
+    if need_env and not identity.get("env"):
+        raise PeblError(f"policy {path}: trained without an environment, so there is none to "
+                        "run it in; pebl predict (or pebl.load_policy) gives its actions, "
+                        "values and uncertainty")
     return algo, identity
 
 

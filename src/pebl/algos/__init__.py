@@ -20,7 +20,7 @@ from pebl.errors import PeblError
 # name -> (algorithm class, config class, action kind)
 REGISTRY: dict[str, tuple[type[Algorithm], type, str]] = {
     "pebl_ddqn": (PeblDDQN, PeblDDQNConfig, "discrete"),
-    "pebl_ddqn_frozen": (PeblDDQN, PeblDDQNFrozenPriorConfig, "discrete"),  # SPEC §3 variant
+    "pebl_ddqn_frozen": (PeblDDQN, PeblDDQNFrozenPriorConfig, "discrete"),  # docs/method.md
     "ddqn": (DDQN, DDQNConfig, "discrete"),
     "bc": (BC, BCConfig, "discrete"),
     "bcq": (DiscreteBCQ, DiscreteBCQConfig, "discrete"),

@@ -13,7 +13,7 @@ atanh(+-1) = +-inf; clamping them to +-(1 - 1e-6) rewards an ever-larger mean an
 without bound. "nll" is offered for data sets without clipped actions.
 
 Acting: tanh(mu(s)) (deterministic), whatever the loss. Defaults: Adam lr 3e-4, batch 256,
-gradient-norm clip 10 (the SAC actor's settings, SPEC §4).
+gradient-norm clip 10 (the SAC actor's settings, docs/defaults.md).
 """
 
 from __future__ import annotations

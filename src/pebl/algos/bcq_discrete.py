@@ -21,7 +21,7 @@ from torch import Tensor, nn
 from pebl.algos.base import Algorithm, ValueEstimate, adam, clip_and_step, hard_update, huber
 from pebl.data import Batch
 from pebl.nets.qnets import mlp
-from pebl.nets.torso import MinAtarTorso
+from pebl.nets.torso import make_torso
 
 
 @dataclass(frozen=True)
@@ -41,7 +41,7 @@ class BCQNetwork(nn.Module):
 
     def __init__(self, obs_shape: tuple[int, ...], n_actions: int, hidden: tuple[int, ...]):
         super().__init__()
-        self.torso = MinAtarTorso(obs_shape)
+        self.torso = make_torso(obs_shape)
         self.q_head = mlp(self.torso.out_features, hidden, n_actions)
         self.imitation_head = mlp(self.torso.out_features, hidden, n_actions)
 

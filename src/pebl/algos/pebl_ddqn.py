@@ -1,4 +1,4 @@
-"""PEBL DDQN: double DQN on the pessimistic lower bound of a randomized-prior ensemble (SPEC §3).
+"""PEBL DDQN: double DQN on the lower bound of a randomized-prior ensemble (docs/method.md).
 
 Per gradient step on a batch (s, a, r, d, s', m):
 
@@ -10,8 +10,8 @@ All heads share the one target y (a per-head penalty feeds back on itself: thesi
 Acting: argmax_a [ mu(s, a) - C_pi * sigma(s, a) ].
 
 ``prior_torso``: "shared" (default, the reference code) lets the priors read the trainable
-torso's features; "frozen" gives them their own frozen torso (SPEC §3's named variant). Then
-each prior is a constant of the observation: its values on the data set's s and s' are
+torso's features; "frozen" gives them their own frozen torso (a named variant,
+docs/method.md). Then each prior is a constant of the observation: its values on the data set's s and s' are
 computed once (``attach_data``) and gathered per batch, which removes the priors from the
 update's forward and backward.
 """

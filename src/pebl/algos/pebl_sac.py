@@ -1,8 +1,9 @@
-"""PEBL SAC: soft actor-critic on the lower bound of a randomized-prior ensemble (SPEC §4).
+"""PEBL SAC: soft actor-critic on the lower bound of a randomized-prior ensemble (docs/method.md).
 
 Two critics Q^1, Q^2, each an ensemble of H heads on (s, a); head k of critic j is
-``Q^j_k = f^j_k + beta * p^j_k`` with its own frozen random prior p^j_k (SPEC §2). All 2H heads
-(and their priors) run as one vectorised ensemble. Per head take the min of the two critics,
+``Q^j_k = f^j_k + beta * p^j_k`` with its own frozen random prior p^j_k (docs/method.md).
+All 2H heads (and their priors) run as one vectorised ensemble. Per head take the min of the
+two critics,
 
     m_k(s, a) = min(Q^1_k(s, a), Q^2_k(s, a)),
     mu(s, a) = mean_k m_k(s, a),      sigma(s, a) = std_k m_k(s, a)   (unbiased, H - 1),
@@ -25,10 +26,11 @@ a~ and a' are drawn once, from the policy as it is at the start of the step (rlk
 the same); the actor and the target use the alpha and C_pi of *after* steps 1-2. Acting:
 tanh(mean) of the actor; ``value`` reports mu, sigma and mu - C_pi sigma.
 
-Defaults (SPEC §4, §2): H = 15, beta = 10, mask probability 0.8, MLPs 256-256 ELU, log-std in
+Defaults (docs/defaults.md): H = 15, beta = 10, mask probability 0.8, MLPs 256-256 ELU, log-std in
 [-20, 2], C_y = 1, C_pi and alpha log-parameterised from 1 and learnt (``auto_c_pi`` /
 ``auto_alpha`` fix them), Adam lr 3e-4 everywhere, every gradient clipped to norm 10,
-batch 256, gamma 0.99, tau 0.005. (The thesis's table says lr 2.5e-4; the SPEC fixes 3e-4.)
+batch 256, gamma 0.99, tau 0.005. (Thesis Table A.2 says lr 2.5e-4 and tau 0.001; the
+reference code uses 3e-4 and 0.005.)
 Randomness: the algorithm's own checkpointed generator (``nets.policies.RandomStream``).
 """
 
@@ -55,7 +57,7 @@ from pebl.nets.policies import (
 
 @dataclass(frozen=True)
 class PeblSACConfig(SACConfig):
-    """SAC's fields (networks, learning rates, tau, clip, alpha, ... with SPEC §4's defaults)
+    """SAC's fields (networks, learning rates, tau, clip, alpha, ... with PEBL SAC's defaults)
     plus the ensemble and its pessimism."""
 
     heads: int = 15

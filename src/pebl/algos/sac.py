@@ -16,7 +16,7 @@ a' ~ pi(.|s'), both drawn from the policy as it is at the start of the step:
 The actor and the target use the alpha of *after* step 1 (as rlkit's SAC). Evaluation acts with
 tanh(mean). Randomness: the algorithm's own checkpointed generator (``nets.policies``).
 
-Defaults are PEBL SAC's (SPEC §4; §5 asks for the same networks and defaults), so that the
+Defaults are PEBL SAC's (docs/defaults.md), so that the
 ensemble and its pessimism are the only difference: critics and actor MLP 256-256 ELU, log-std
 clamped to [-20, 2], Adam lr 3e-4 for critics, actor and alpha, batch 256, gamma 0.99,
 tau 0.005, every gradient clipped to norm 10, Huber TD loss, alpha learnt from 1.
@@ -50,7 +50,7 @@ from pebl.nets.policies import (
 
 @dataclass(frozen=True)
 class SACConfig:
-    """Defaults: SPEC §4 (PEBL SAC's), see the module docstring."""
+    """Defaults: PEBL SAC's (docs/defaults.md), see the module docstring."""
 
     hidden: tuple[int, ...] = (256, 256)  # critics
     actor_hidden: tuple[int, ...] = (256, 256)

@@ -1,8 +1,9 @@
 """Online DQN for MinAtar experts (the data-collection policies of the epsilon-greedy data sets).
 
-Recipe (SPEC §8): conv 16 -> 128 -> 128 -> |A| with ReLU, batch 32, replay buffer 100k,
-Adam lr 2.5e-4, epsilon decays linearly 1.0 -> 0.1 over 100k steps, hard target sync every
-1000 steps, Huber loss, gamma 0.99, one update per environment step after 5000 warm-up steps.
+Recipe (the reference code's, docs/data.md): conv 16 -> 128 -> 128 -> |A| with ReLU, batch 32,
+replay buffer 100k, Adam lr 2.5e-4, epsilon decays linearly 1.0 -> 0.1 over 100k steps, hard
+target sync every 1000 steps, Huber loss, gamma 0.99, one update per environment step after
+5000 warm-up steps.
 
 Training is resumable: every ``checkpoint_every`` steps the networks, optimizer, replay buffer and
 counters are saved atomically; rerunning the same command continues from there. (The environment's

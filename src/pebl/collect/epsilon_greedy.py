@@ -1,4 +1,4 @@
-"""Epsilon-greedy MinAtar data sets from a DQN expert (SPEC §8, after Buckman et al. 2020).
+"""Epsilon-greedy MinAtar data sets from a DQN expert (docs/data.md, after Buckman et al. 2020).
 
 One continuous stream of ``steps`` environment steps: at every step draw u ~ U[0, 1); a uniformly
 random action when u <= epsilon (epsilon = 0 never acts randomly, epsilon = 1 always does), the
@@ -73,7 +73,7 @@ def generate_epsilon_greedy(
         "step_cap": int(step_cap),
         "completed_episodes": len(episode_returns),
         "episode_return_mean": float(np.mean(episode_returns)) if episode_returns else None,
-        "recipe": "pebl epsilon-greedy v1 (SPEC §8)",
+        "recipe": "pebl epsilon-greedy v1 (docs/data.md)",
     }
     return Transitions.from_numpy(
         observations=observations,

@@ -1,4 +1,4 @@
-"""maze2d data sets regenerated with D4RL's recipe (SPEC §8).
+"""maze2d data sets regenerated with D4RL's recipe (docs/data.md).
 
 Checked against D4RL's ``scripts/generation/generate_maze2d_datasets.py`` (run with
 ``--noisy``, as for the released ``maze2d-*-v1`` files), ``d4rl/pointmaze/waypoint_controller.py``,

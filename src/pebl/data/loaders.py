@@ -13,6 +13,11 @@ Minari (``$MINARI_DATASETS_PATH`` or ``~/.minari/datasets``, ``<id>/data/main_da
 episode groups ``episode_<k>`` holding ``observations`` (T + 1 rows), ``actions``, ``rewards``,
 ``terminations``, ``truncations`` (T rows) become transitions with exact next observations;
 a dictionary observation uses its ``observation`` entry (plus ``desired_goal`` when asked).
+The set's environment spec (the root attribute ``env_spec``, or ``env_spec`` in the
+``metadata.json`` beside the HDF5 file, as Minari's versions store it: a Gymnasium
+``EnvSpec`` as JSON) is recorded as ``attrs["env_spec_id"]``; when it names an environment
+pebl can make (:func:`pebl_env_for_gym_id`), that pebl id becomes ``attrs["env"]``, so
+training evaluates on it; otherwise the set trains without a simulator.
 """
 
 from __future__ import annotations
@@ -148,6 +153,12 @@ def _minari_reader(with_goal: bool):
             if key in f.attrs:
                 value = f.attrs[key]
                 attrs[key] = value.item() if hasattr(value, "item") else str(value)
+        gym_id = _minari_env_spec_id(f.attrs, Path(f.filename).parent / "metadata.json")
+        if gym_id is not None:
+            attrs["env_spec_id"] = gym_id
+            env = pebl_env_for_gym_id(gym_id)
+            if env is not None:
+                attrs["env"] = env
         return Transitions.from_numpy(**arrays, attrs=json.loads(json.dumps(attrs, default=str)))
 
     return read
@@ -164,6 +175,50 @@ def load_minari(dataset_id: str, root: str | os.PathLike | None = None,
     data = read_hdf5(path, _minari_reader(with_goal))
     data.attrs["name"] = dataset_id
     return data
+
+
+# Gymnasium ids of environments pebl makes itself, as pebl ids. MinAtar's own Gymnasium
+# environments are left out on purpose: their observations are [10, 10, C] where pebl's are
+# [C, 10, 10], so a data set recorded on them does not fit pebl's MinAtar environment.
+_MAZE2D_GYM_ID = re.compile(r"^maze2d-(umaze|medium|large)(-dense)?-v1$")
+
+
+def pebl_env_for_gym_id(gym_id: str) -> str | None:
+    """The pebl environment id of a Gymnasium id, or None where pebl cannot make that env:
+    the locomotion tasks at pebl's version (``Hopper-v4`` -> ``mujoco:hopper``; other versions
+    have other dynamics) and D4RL's maze2d names (``maze2d-umaze-v1`` -> ``maze2d:umaze``)."""
+    from pebl.envs.locomotion import TASKS, VERSION
+
+    for task, name in TASKS.items():
+        if gym_id == f"{name}-{VERSION}":
+            return f"mujoco:{task}"
+    m = _MAZE2D_GYM_ID.match(gym_id)
+    if m:
+        return f"maze2d:{m.group(1)}{m.group(2) or ''}"
+    return None
+
+
+def _minari_env_spec_id(f_attrs: Any, metadata_path: Path) -> str | None:
+    """The ``id`` of a Minari set's env spec (HDF5 root attribute, else ``metadata.json``);
+    None when the set records none. A malformed spec is an error naming where it is."""
+    raw: Any = f_attrs.get("env_spec") if f_attrs is not None else None
+    where = "attribute 'env_spec'"
+    if raw is None and metadata_path.is_file():
+        where = f"{metadata_path}: 'env_spec'"
+        try:
+            raw = json.loads(metadata_path.read_text()).get("env_spec")
+        except (json.JSONDecodeError, UnicodeDecodeError, AttributeError) as exc:
+            raise PeblError(f"{metadata_path}: not a JSON object ({exc})") from None
+    if raw is None:
+        return None
+    if isinstance(raw, bytes):
+        raw = raw.decode("utf-8", errors="replace")
+    try:
+        spec = json.loads(raw) if isinstance(raw, str) else raw
+        gym_id = spec["id"]
+    except (json.JSONDecodeError, TypeError, KeyError):
+        raise PeblError(f"{where}: not a Gymnasium EnvSpec (JSON with an 'id')") from None
+    return str(gym_id) if gym_id else None
 
 
 # --------------------------------------------------------------------------- dispatch

@@ -1,7 +1,7 @@
 """D4RL maze2d (v1) re-created on the ``mujoco`` Python bindings, as ``gymnasium.Env``.
 
 The ``d4rl`` package needs mujoco-py and MuJoCo 2.1 binaries; this module rebuilds its point-mass
-maze from the same facts (SPEC §8, checked against D4RL's ``d4rl/pointmaze/maze_model.py``):
+maze from the same facts (docs/data.md, checked against D4RL's ``d4rl/pointmaze/maze_model.py``):
 
 - A point mass (sphere of radius 0.1, density 1000, so mass 4/3·π·0.1³·1000 ≈ 4.19) moves in the
   plane on two slide joints (damping 1), driven by two motors of gear 100 with controls in

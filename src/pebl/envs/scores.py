@@ -5,7 +5,7 @@ Reference returns as D4RL publishes them (``d4rl/infos.py`` and the ``ref_min_sc
 locomotion tasks, whose references are the same for every data set (random, medium,
 medium-replay, medium-expert, expert) and version (v0, v1, v2). They are used as they are:
 D4RL's maze2d R_max came from a controller whose waypoints went stale after its first episode,
-so recomputing it gives other numbers (SPEC §8), and scores above 100 are normal on maze2d.
+so recomputing it gives other numbers (docs/data.md), and scores above 100 are normal on maze2d.
 
 A check of pebl's re-created maze2d against R_min (uniform random actions, 200 episodes,
 ± standard error; measured 2026-12-12): sparse umaze 32.0 ± 4.3 (D4RL 23.85), medium

@@ -147,7 +147,10 @@ def run(cfg: dict, progress: bool = True) -> tuple[dict, dict]:
 
 
 def _checks(results: dict) -> dict:
-    """The issue's expectations, evaluated on the means (reported, never tuned for)."""
+    """The expected outcomes (docs/method.md), evaluated on the means (reported, never
+    tuned for): a beta = 10 ensemble separates the data from the gap and edges (AUROC >= 0.9)
+    without following the noise (noisy/clean ratio in [0.5, 2]); MC dropout follows the noise
+    at every rate (ratio > 1)."""
     out: dict = {}
     ens = results.get("ensemble", {}).get("beta=10")
     if ens:

@@ -6,7 +6,7 @@ from pebl.nets.ensemble import (
     RandomizedPriorEnsemble,
     ensemble_mean_std,
 )
-from pebl.nets.torso import MinAtarTorso, minatar_feature_dim
+from pebl.nets.torso import MinAtarTorso, MLPTorso, make_torso, minatar_feature_dim
 
 __all__ = [
     "EnsembleLinear",
@@ -14,5 +14,7 @@ __all__ = [
     "RandomizedPriorEnsemble",
     "ensemble_mean_std",
     "MinAtarTorso",
+    "MLPTorso",
+    "make_torso",
     "minatar_feature_dim",
 ]

@@ -148,9 +148,9 @@ def ensemble_mean_std(values: Tensor, dim: int = 0) -> tuple[Tensor, Tensor]:
 
 
 def masked_ensemble_loss(per_head: Tensor, mask: Tensor | None) -> Tensor:
-    """Bootstrap-masked ensemble loss (SPEC §2): ``per_head`` losses ``[H, B]``, ``mask`` bool
-    ``[B, H]`` (or None: all heads). Each transition is normalised by its number of active
-    heads, ``sum_k m_jk l_jk / (sum_k m_jk + 1e-7)``, then the batch is averaged."""
+    """Bootstrap-masked ensemble loss (docs/method.md): ``per_head`` losses ``[H, B]``,
+    ``mask`` bool ``[B, H]`` (or None: all heads). Each transition is normalised by its number
+    of active heads, ``sum_k m_jk l_jk / (sum_k m_jk + 1e-7)``, then the batch is averaged."""
     if mask is None:
         return per_head.mean()
     m = mask.t().to(per_head.dtype)

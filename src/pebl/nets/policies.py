@@ -152,8 +152,8 @@ class CriticEnsemble(nn.Module):
 
     ``forward(obs [..., obs_dim], action [..., act_dim])`` returns ``[critics, heads, ...]``.
     With ``prior_scale = beta > 0`` each head has its own frozen random prior of the same shape
-    (SPEC §2); the prior's weights are excluded from :meth:`trainable_parameters` but gradients
-    still flow through it to the action (the actor's loss needs them).
+    (docs/method.md); the prior's weights are excluded from :meth:`trainable_parameters` but
+    gradients still flow through it to the action (the actor's loss needs them).
     """
 
     def __init__(

@@ -9,7 +9,7 @@ from torch import Tensor, nn
 
 from pebl.errors import PeblError
 from pebl.nets.ensemble import RandomizedPriorEnsemble
-from pebl.nets.torso import MinAtarTorso
+from pebl.nets.torso import make_torso
 from pebl.speed import in_float32
 
 
@@ -34,11 +34,12 @@ def mlp(in_features: int, hidden: Sequence[int], out_features: int, activation=n
 
 
 class QNetwork(nn.Module):
-    """MinAtar torso + MLP: ``[B, C, 10, 10] -> [B, n_out]`` (Q-values or logits)."""
+    """Torso (``make_torso``: conv for ``[C, 10, 10]`` grids, MLP for vectors) + MLP:
+    ``[B, *obs_shape] -> [B, n_out]`` (Q-values or logits)."""
 
     def __init__(self, obs_shape: tuple[int, ...], n_out: int, hidden: Sequence[int]) -> None:
         super().__init__()
-        self.torso = MinAtarTorso(obs_shape)
+        self.torso = make_torso(obs_shape)
         self.head = mlp(self.torso.out_features, hidden, n_out)
 
     def forward(self, obs: Tensor) -> Tensor:
@@ -46,10 +47,10 @@ class QNetwork(nn.Module):
 
 
 class EnsembleQNetwork(nn.Module):
-    """Trainable torso + H heads with randomized priors: ``-> [H, B, |A|]``.
+    """Trainable torso (``make_torso``) + H heads with randomized priors: ``-> [H, B, |A|]``.
 
     ``prior_torso="shared"`` (the reference code): the frozen priors read the same trainable
-    torso features as the heads. ``"frozen"`` (SPEC §3's named variant): the priors read the
+    torso features as the heads. ``"frozen"`` (a named variant, docs/method.md): the priors read the
     observation through their own frozen torso, so a prior's output is a fixed function of the
     observation: no gradient flows through it, and on data-set states it can be computed once.
     """
@@ -69,13 +70,13 @@ class EnsembleQNetwork(nn.Module):
         if prior_torso not in self.PRIOR_TORSOS:
             raise PeblError(f"prior_torso: unknown value {prior_torso!r}; "
                             f"choose from {', '.join(self.PRIOR_TORSOS)}")
-        self.torso = MinAtarTorso(obs_shape)
+        self.torso = make_torso(obs_shape)
         self.heads = RandomizedPriorEnsemble(
             heads, self.torso.out_features, hidden, n_actions, beta=prior_scale
         )
         self.prior_torso = None
         if prior_torso == "frozen":  # built last: the shared variant's initialisation is unchanged
-            self.prior_torso = MinAtarTorso(obs_shape).requires_grad_(False)
+            self.prior_torso = make_torso(obs_shape).requires_grad_(False)
 
     def trainable_parameters(self) -> list[nn.Parameter]:
         return list(self.torso.parameters()) + self.heads.trainable_parameters()

@@ -4,7 +4,7 @@ Head k predicts ``f_k(x) + beta * p_k(x)`` with ``p_k`` a frozen random MLP of t
 (:class:`pebl.nets.RandomizedPriorEnsemble`, the block the RL agents use). Every training point j
 gets one fixed bootstrap mask ``m_jk ~ Bernoulli(mask_prob)`` per head, drawn once in ``fit``; the
 loss of a point is ``sum_k m_jk * l_jk / (sum_k m_jk + 1e-7)`` and the batch loss is the mean over
-points (SPEC §2). The prediction is the mean over heads and the uncertainty their unbiased
+points (docs/method.md). The prediction is the mean over heads and the uncertainty their unbiased
 (H - 1) standard deviation.
 """
 

@@ -1,4 +1,4 @@
-"""The two-cluster regression problem of thesis §4.2 (SPEC §6), its regions and its scores.
+"""The two-cluster regression problem of thesis §4.2 (docs/method.md), its regions and its scores.
 
 Data (one draw per seed): ``n_per_cluster`` inputs uniform on the *clean* interval (default
 [-3, -1]) with noiseless targets ``f(x)``, and as many uniform on the *noisy* interval (default
