@@ -37,6 +37,9 @@ class Fixed(torch.nn.Module):
     def forward(self, obs, prior=None):
         return self.values
 
+    def values_and_logits(self, obs, prior=None):
+        return self.values, None
+
 
 def test_pebl_target_matches_hand_computation():
     algo = PeblDDQN(OBS, 3, PeblDDQNConfig(heads=3, hidden=(4,), c_pi=1.0, c_y=2.0, gamma=0.9))
@@ -322,3 +325,78 @@ def test_cql_refuses_negative_alpha():
 
     with pytest.raises(PeblError, match="alpha"):
         DiscreteCQL(OBS, 6, DiscreteCQLConfig(alpha=-1.0))
+
+
+# --------------------------------------------------------------------------- PEBL DDQN support
+class FixedWithLogits(torch.nn.Module):
+    """A stand-in ensemble returning fixed Q heads and fixed imitation logits."""
+
+    def __init__(self, values, logits):
+        super().__init__()
+        self.values, self.logits = values, logits
+
+    def values_and_logits(self, obs, prior=None):
+        return self.values, self.logits
+
+    def forward(self, obs, prior=None):
+        return self.values
+
+
+def test_support_filter_matches_hand_computation():
+    from pebl.algos.pebl_ddqn import supported
+
+    # probabilities [0.5, 0.3, 0.2] -> ratios to the max [1, 0.6, 0.4]
+    logits = torch.log(torch.tensor([[0.5, 0.3, 0.2]]))
+    assert supported(logits, 0.5).tolist() == [[True, True, False]]
+    assert supported(logits, 0.3).tolist() == [[True, True, True]]
+    assert supported(logits, 0.61).tolist() == [[True, False, False]]
+
+
+def test_support_filter_restricts_the_targets_argmax_to_supported_actions():
+    from pebl.algos.pebl_ddqn import PeblDDQNSupportConfig
+
+    algo = PeblDDQN(OBS, 3, PeblDDQNSupportConfig(heads=2, hidden=(4,), c_pi=0.0, c_y=0.0,
+                                                  gamma=0.5))
+    online = torch.tensor([[[5.0, 1.0, 2.0]], [[5.0, 1.0, 2.0]]])  # [H=2, B=1, A=3]
+    target = torch.tensor([[[7.0, 3.0, 4.0]], [[7.0, 3.0, 4.0]]])
+    # behaviour: action 0 never taken (logit -inf), actions 1 and 2 equally likely
+    logits = torch.tensor([[-1e9, 0.0, 0.0]])
+    algo.q, algo.q_target = FixedWithLogits(online, logits), Fixed(target)
+    batch = Batch(obs=torch.zeros(1, *OBS, dtype=torch.bool), action=torch.tensor([1]),
+                  reward=torch.tensor([1.0]), terminal=torch.tensor([0.0]),
+                  next_obs=torch.zeros(1, *OBS, dtype=torch.bool), mask=None)
+    # unfiltered a* would be 0 (Q 5); among the supported {1, 2} it is 2: y = 1 + 0.5 * 4
+    torch.testing.assert_close(algo.td_target(batch), torch.tensor([3.0]))
+    assert algo.act(batch.obs).tolist() == [2]
+
+
+def test_support_variant_learns_the_behaviour_and_acts_inside_it():
+    from pebl.algos.pebl_ddqn import PeblDDQNSupportConfig
+
+    torch.manual_seed(0)
+    algo = PeblDDQN(OBS, 6, PeblDDQNSupportConfig(heads=3, hidden=(16,), learning_rate=1e-2))
+    base = make_batch(b=2)
+    batch = Batch(obs=base.obs, action=torch.tensor([4, 4]), reward=torch.zeros(2),
+                  terminal=torch.ones(2), next_obs=base.next_obs,
+                  mask=torch.ones(2, 3, dtype=torch.bool))
+    for _ in range(100):
+        metrics = algo.update(batch)
+    assert metrics["imitation_loss"] < 0.1
+    assert algo.act(batch.obs).tolist() == [4, 4]  # the only supported action
+
+
+def test_support_threshold_out_of_range_is_refused():
+    from pebl.errors import PeblError
+
+    with pytest.raises(PeblError, match="support_threshold"):
+        PeblDDQN(OBS, 6, PeblDDQNConfig(support_threshold=1.0))
+
+
+def test_thesis_pebl_ddqn_is_unchanged_by_the_support_option():
+    torch.manual_seed(0)
+    a = PeblDDQN(OBS, 6, PeblDDQNConfig(heads=3, hidden=(8,)))
+    torch.manual_seed(0)
+    b = PeblDDQN(OBS, 6, PeblDDQNConfig(heads=3, hidden=(8,), support_threshold=0.0))
+    assert a.q.imitation is None and b.q.imitation is None
+    for (k, va), (_, vb) in zip(a.q.state_dict().items(), b.q.state_dict().items(), strict=True):
+        assert torch.equal(va, vb), k

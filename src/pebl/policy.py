@@ -62,6 +62,7 @@ OUTPUTS = ("action", "mean", "std", "lower", "ood")
 INFERENCE_STATE: dict[str, tuple[str, ...]] = {
     "pebl_ddqn": ("q", "log_c_pi"),
     "pebl_ddqn_frozen": ("q", "log_c_pi"),
+    "pebl_ddqn_support": ("q", "log_c_pi"),
     "ddqn": ("q",),
     "cql_discrete": ("q",),
     "bc": ("policy",),
@@ -157,17 +158,28 @@ class EnsembleQPolicy(InferenceModule):
 
     ensemble = True
 
-    def __init__(self, q: nn.Module, c_pi: float, sigma_threshold: float | None) -> None:
+    def __init__(self, q: nn.Module, c_pi: float, sigma_threshold: float | None,
+                 support_threshold: float = 0.0) -> None:
         super().__init__(sigma_threshold)
         self.q = q
+        self.support_threshold = float(support_threshold)  # PEBL DDQN's support filter
         self.register_buffer("c_pi", torch.tensor(float(c_pi), dtype=torch.float32))
 
-    def _stats(self, obs: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        std, mean = torch.std_mean(self.q(obs), dim=0, correction=1)  # [B, A]
-        return mean, std, mean - self.c_pi * std
+    def _stats(self, obs: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Mean, std, lower bound ``[B, A]`` and the lower bound acting ranks (-inf on the
+        actions the support filter removes, when it is on)."""
+        q, logits = self.q.values_and_logits(obs)
+        std, mean = torch.std_mean(q, dim=0, correction=1)  # [B, A]
+        lower = mean - self.c_pi * std
+        ranked = lower
+        if logits is not None:
+            probs = logits.float().softmax(-1)
+            allowed = probs >= self.support_threshold * probs.max(-1, keepdim=True).values
+            ranked = lower.masked_fill(~allowed, -torch.inf)
+        return mean, std, lower, ranked
 
     def act(self, obs: Tensor) -> Tensor:
-        return self._stats(obs)[2].argmax(-1)
+        return self._stats(obs)[3].argmax(-1)
 
     def value(self, obs: Tensor, action: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         idx = action.view(1, -1, 1)
@@ -177,8 +189,8 @@ class EnsembleQPolicy(InferenceModule):
         return mean, std, mean - self.c_pi * std
 
     def forward(self, obs: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-        mean, std, lower = self._stats(obs)  # the network runs once for act and value
-        action = lower.argmax(-1)
+        mean, std, lower, ranked = self._stats(obs)  # the network runs once for act and value
+        action = ranked.argmax(-1)
         idx = action.unsqueeze(1)
         mean, std, lower = (t.gather(1, idx).squeeze(1) for t in (mean, std, lower))
         return action, mean, std, lower, self.flag(std)
@@ -316,7 +328,8 @@ def inference_module(algo: Any, sigma_threshold: float | None = None) -> Inferen
     module: InferenceModule
     # Subclasses before their bases: PeblSAC and CQL are SACs, discrete CQL is a DDQN.
     if isinstance(algo, PeblDDQN):
-        module = EnsembleQPolicy(algo.q, float(algo.c_pi), sigma_threshold)
+        module = EnsembleQPolicy(algo.q, float(algo.c_pi), sigma_threshold,
+                                 algo.config.support_threshold)
     elif isinstance(algo, DiscreteBCQ):
         module = DiscreteBCQPolicy(algo.net, algo.config.threshold)
     elif isinstance(algo, DDQN):
@@ -446,7 +459,8 @@ def read_algorithm(path: str | Path, device: str | torch.device = "cpu"):
             obs_shape, n_actions = env_spaces(identity["env"])
             description = policy_description(
                 name, obs_shape, n_actions, kind == "discrete", "unknown",
-                name in ("pebl_ddqn", "pebl_ddqn_frozen", "pebl_sac"), None)
+                name in ("pebl_ddqn", "pebl_ddqn_frozen", "pebl_ddqn_support", "pebl_sac"),
+                None)
     except (KeyError, TypeError, ValueError) as exc:
         raise PeblError(f"policy {path}: malformed description ({exc!r:.200})") from None
     algo = cls(obs_shape, n_actions, config, device=dev)

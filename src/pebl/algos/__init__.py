@@ -12,7 +12,12 @@ from pebl.algos.bcq_discrete import DiscreteBCQ, DiscreteBCQConfig
 from pebl.algos.cql import CQL, CQLConfig
 from pebl.algos.cql_discrete import DiscreteCQL, DiscreteCQLConfig
 from pebl.algos.ddqn import DDQN, DDQNConfig
-from pebl.algos.pebl_ddqn import PeblDDQN, PeblDDQNConfig, PeblDDQNFrozenPriorConfig
+from pebl.algos.pebl_ddqn import (
+    PeblDDQN,
+    PeblDDQNConfig,
+    PeblDDQNFrozenPriorConfig,
+    PeblDDQNSupportConfig,
+)
 from pebl.algos.pebl_sac import PeblSAC, PeblSACConfig
 from pebl.algos.sac import SAC, SACConfig
 from pebl.errors import PeblError
@@ -21,6 +26,7 @@ from pebl.errors import PeblError
 REGISTRY: dict[str, tuple[type[Algorithm], type, str]] = {
     "pebl_ddqn": (PeblDDQN, PeblDDQNConfig, "discrete"),
     "pebl_ddqn_frozen": (PeblDDQN, PeblDDQNFrozenPriorConfig, "discrete"),  # docs/method.md
+    "pebl_ddqn_support": (PeblDDQN, PeblDDQNSupportConfig, "discrete"),  # support filter
     "ddqn": (DDQN, DDQNConfig, "discrete"),
     "bc": (BC, BCConfig, "discrete"),
     "bcq": (DiscreteBCQ, DiscreteBCQConfig, "discrete"),

@@ -9,11 +9,26 @@ Per gradient step on a batch (s, a, r, d, s', m):
 All heads share the one target y (a per-head penalty feeds back on itself: thesis §5.1).
 Acting: argmax_a [ mu(s, a) - C_pi * sigma(s, a) ].
 
+``support_threshold`` tau > 0 (the named variant ``pebl_ddqn_support``; 0, the thesis's
+method, by default) restricts both argmaxes to the actions the data supports. An imitation
+head on the shared torso learns the behaviour policy G(a|s) (cross-entropy on the data's
+actions plus ``imitation_regulariser`` times the mean squared logit, discrete BCQ's loss), and
+
+    allowed(s) = { a : G(a|s) / max_a' G(a'|s) >= tau }
+    a*  = argmax_{a in allowed(s')} [ mu_theta(s', a) - C_pi * sigma_theta(s', a) ]
+    act = argmax_{a in allowed(s)}  [ mu(s, a) - C_pi * sigma(s, a) ]
+
+Why (results/minatar/ablation/): on narrow data the ensemble's spread does not grow on the
+actions the data never takes (the trained heads cancel their priors on every action at
+once, since all actions share the torso and the heads' hidden layers), so the lower bound
+alone cannot tell them apart; the filter removes them, and the lower bound chooses among the
+rest. The learning target stays the ensemble's lower bound.
+
 ``prior_torso``: "shared" (default, the reference code) lets the priors read the trainable
 torso's features; "frozen" gives them their own frozen torso (a named variant,
-docs/method.md). Then each prior is a constant of the observation: its values on the data set's s and s' are
-computed once (``attach_data``) and gathered per batch, which removes the priors from the
-update's forward and backward.
+docs/method.md). Then each prior is a constant of the observation: its values on the data
+set's s and s' are computed once (``attach_data``) and gathered per batch, which removes the
+priors from the update's forward and backward.
 """
 
 from __future__ import annotations
@@ -22,6 +37,7 @@ import copy
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from pebl.algos.base import (
@@ -37,6 +53,12 @@ from pebl.data import Batch
 from pebl.errors import PeblError
 from pebl.nets.ensemble import ensemble_mean_std
 from pebl.nets.qnets import EnsembleQNetwork
+
+
+def supported(logits: Tensor, threshold: float) -> Tensor:
+    """``G(a|s) / max_a' G(a'|s) >= threshold`` for imitation logits ``[B, A]`` (bool)."""
+    probs = logits.float().softmax(-1)
+    return probs >= threshold * probs.max(-1, keepdim=True).values
 
 
 @dataclass(frozen=True)
@@ -55,6 +77,8 @@ class PeblDDQNConfig:
     auto_c_pi: bool = False  # Lagrangian tuning of C_pi (thesis appendix B.3: slightly worse)
     c_pi_learning_rate: float = 2.5e-4
     prior_torso: str = "shared"  # or "frozen": the priors' own frozen torso (see above)
+    support_threshold: float = 0.0  # tau of the support filter; 0: no filter (see above)
+    imitation_regulariser: float = 0.01  # the filter's imitation loss: lambda * mean(logit^2)
 
 
 @dataclass(frozen=True)
@@ -63,6 +87,14 @@ class PeblDDQNFrozenPriorConfig(PeblDDQNConfig):
     (a named algorithm, so grids and result files keep it apart from ``pebl_ddqn``)."""
 
     prior_torso: str = "frozen"
+
+
+@dataclass(frozen=True)
+class PeblDDQNSupportConfig(PeblDDQNConfig):
+    """The registry's ``pebl_ddqn_support``: PEBL DDQN with the support filter (tau as
+    discrete BCQ's 0.3), so grids and result files keep it apart from ``pebl_ddqn``."""
+
+    support_threshold: float = 0.3
 
 
 class PeblDDQN(Algorithm):
@@ -84,11 +116,15 @@ class PeblDDQN(Algorithm):
                             f"got {config.c_pi}")
         if config.c_pi < 0 or config.c_y < 0:
             raise PeblError("pebl_ddqn: c_pi and c_y must be >= 0")
+        if not 0.0 <= config.support_threshold < 1.0:
+            raise PeblError(f"pebl_ddqn: support_threshold must be in [0, 1), got "
+                            f"{config.support_threshold}")
         self.config = cfg = config
         self.device = torch.device(device)
         self.mask_heads, self.mask_prob = cfg.heads, cfg.mask_prob
         self.q = EnsembleQNetwork(obs_shape, n_actions, cfg.heads, cfg.hidden, cfg.prior_scale,
-                                  prior_torso=cfg.prior_torso)
+                                  prior_torso=cfg.prior_torso,
+                                  imitation=cfg.support_threshold > 0)
         self.q.to(self.device)
         self.q_target = copy.deepcopy(self.q).requires_grad_(False)
         self.params = self.q.trainable_parameters()
@@ -106,10 +142,16 @@ class PeblDDQN(Algorithm):
     def c_pi(self) -> Tensor:
         return self.log_c_pi.detach().exp()
 
-    def pessimistic(self, q_heads: Tensor, c: Tensor | float) -> Tensor:
-        """``mu - c * sigma`` over the head axis of ``[H, B, A]`` values."""
+    def pessimistic(
+        self, q_heads: Tensor, c: Tensor | float, logits: Tensor | None = None
+    ) -> Tensor:
+        """``mu - c * sigma`` over the head axis of ``[H, B, A]`` values; with imitation
+        ``logits`` (the support filter), -inf on the actions the data does not support."""
         mean, std = ensemble_mean_std(q_heads)
-        return mean - c * std
+        lower = mean - c * std
+        if logits is None:
+            return lower
+        return lower.masked_fill(~supported(logits, self.config.support_threshold), -torch.inf)
 
     @torch.no_grad()
     def next_state_values(
@@ -118,7 +160,8 @@ class PeblDDQN(Algorithm):
         """Target heads' values ``[H, B]`` at ``a* = argmax_a [mu - C_pi sigma]`` (online net).
         ``prior_next``: the frozen priors' values at s' (the target net's priors are the same
         constants), when known."""
-        next_action = self.pessimistic(self.q(next_obs, prior_next), c_pi).argmax(-1)
+        next_online, next_logits = self.q.values_and_logits(next_obs, prior_next)
+        next_action = self.pessimistic(next_online, c_pi, next_logits).argmax(-1)
         next_q = self.q_target(next_obs, prior_next)  # [H, B, A]
         idx = next_action.view(1, -1, 1).expand(next_q.shape[0], -1, 1)
         return next_q.gather(2, idx).squeeze(2)
@@ -136,10 +179,12 @@ class PeblDDQN(Algorithm):
     def forward_terms(
         self, obs: Tensor, next_obs: Tensor, c_pi: Tensor,
         prior: Tensor | None = None, prior_next: Tensor | None = None,
-    ) -> tuple[Tensor, Tensor]:
-        """Every network evaluation of one step (compilable): Q(s, .) ``[H, B, A]`` with its
-        graph, and the target heads' values at s' ``[H, B]`` without."""
-        return self.q(obs, prior), self.next_state_values(next_obs, c_pi, prior_next)
+    ) -> tuple[Tensor, Tensor | None, Tensor]:
+        """Every network evaluation of one step (compilable): Q(s, .) ``[H, B, A]`` and the
+        imitation logits at s (None without the support filter) with their graph, and the
+        target heads' values at s' ``[H, B]`` without."""
+        q_all, logits = self.q.values_and_logits(obs, prior)
+        return q_all, logits, self.next_state_values(next_obs, c_pi, prior_next)
 
     @torch.no_grad()
     def cached_priors(self, index: Tensor | None) -> tuple[Tensor | None, Tensor | None]:
@@ -164,18 +209,25 @@ class PeblDDQN(Algorithm):
     def update(self, batch: Batch) -> dict[str, Tensor]:
         cfg = self.config
         prior, prior_next = self.cached_priors(batch.index)
-        q_all, next_q = self.fast(self.forward_terms)(
+        q_all, logits, next_q = self.fast(self.forward_terms)(
             batch.obs, batch.next_obs, self.c_pi, prior, prior_next
         )
         y = self.target_from(batch.reward, batch.terminal, next_q)
         idx = batch.action.view(1, -1, 1).expand(q_all.shape[0], -1, 1)
         q_data = q_all.gather(2, idx).squeeze(2)  # [H, B]
         loss = masked_ensemble_loss(huber(q_data, y.expand_as(q_data)), batch.mask)
+        imitation_loss = None
+        if logits is not None:
+            imitation_loss = F.cross_entropy(logits.float(), batch.action)
+            loss = loss + imitation_loss + cfg.imitation_regulariser * logits.float().pow(
+                2).mean()
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = clip_and_step(self.opt, self.params, cfg.grad_clip)
 
         metrics = {"loss": loss.detach(), "grad_norm": grad_norm, "target_mean": y.mean()}
+        if imitation_loss is not None:
+            metrics["imitation_loss"] = imitation_loss.detach()
         with torch.no_grad():
             q_det = q_all.detach()
             sigma_data = q_data.detach().std(0).mean()
@@ -201,7 +253,8 @@ class PeblDDQN(Algorithm):
 
     @torch.no_grad()
     def act(self, obs: Tensor, deterministic: bool = True) -> Tensor:
-        return self.pessimistic(self.q(obs), self.c_pi).argmax(-1)
+        q, logits = self.q.values_and_logits(obs)
+        return self.pessimistic(q, self.c_pi, logits).argmax(-1)
 
     @torch.no_grad()
     def value(self, obs: Tensor, action: Tensor) -> ValueEstimate:

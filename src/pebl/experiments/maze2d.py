@@ -2,10 +2,11 @@
 
 Each maze has one data set regenerated with the D4RL recipe (data seed 0, 1M / 2M / 4M steps,
 as D4RL ships one file per maze); each (maze, algorithm, seed) run trains on it and writes one
-result JSON (SPEC §9) with the final-step normalised score over the profile's episodes to
-``results/maze2d/<profile>/runs/``. Rerunning skips finished runs and resumes killed ones.
-``pebl plot maze2d`` aggregates them into a table beside the thesis's and CORL's numbers, and
-learning curves (return and Q statistics against steps, thesis Figure 7.7 style).
+result JSON (docs/results-layout.md) with the final-step normalised score over the profile's
+episodes to ``results/maze2d/<profile>/runs/``. Rerunning skips finished runs and resumes
+killed ones. ``pebl plot maze2d`` aggregates them into a table beside the thesis's and CORL's
+numbers, and learning curves (return and Q statistics against steps, thesis Figure 7.7
+style).
 """
 
 from __future__ import annotations
@@ -13,13 +14,12 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from pebl.errors import PeblError
 from pebl.experiments.grid import (
     int_list,
-    keep_metrics,
     name_list,
     reuse_result,
     schedule,
@@ -31,7 +31,7 @@ MAZES = ("umaze", "medium", "large")
 ALGOS = ("pebl_sac", "sac", "bc_gaussian", "bcq_vae", "cql")
 
 # Normalised final scores: the thesis (PEBL SAC, SAC, BC, BCQ; seed 0, 500k steps) and the
-# strongest public final scores (CORL, 4 seeds), SPEC §8.
+# strongest public final scores (CORL, 4 seeds); docs/data.md.
 THESIS = {
     "pebl_sac": (151.1, 146.6, 129.5), "sac": (88.2, 26.1, -1.9),
     "bc_gaussian": (3.8, 30.3, 5.0), "bcq_vae": (12.8, 8.3, 6.2),
@@ -83,18 +83,13 @@ def add_grid_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--results", default=None, help="default: results/maze2d/<profile>")
 
 
-def planned_runs(args: argparse.Namespace, profile: Profile) -> list[tuple[Path, str, int]]:
-    """Every run of the grid as (result file, algorithm, gradient steps), in running order."""
-    steps = args.steps or profile.steps
-    return [(Path(args.results) / "runs" / f"{run_name(maze, algo, seed)}.json", algo, steps)
-            for seed in args.seeds or profile.seeds for maze in args.mazes for algo in args.algos]
+def run_specs(args: argparse.Namespace, profile: Profile) -> list:
+    """The grid's runs as :class:`pebl.experiments.backends.RunSpec`, in running order."""
+    from functools import partial
 
-
-def run_grid(args: argparse.Namespace, profile: Profile) -> None:
     from pebl.algos import REGISTRY
     from pebl.collect.maze2d import DEFAULT_STEPS, make_maze2d_dataset
-    from pebl.commands import print_result, run_training
-    from pebl.io import write_json
+    from pebl.experiments.backends import RunSpec
     from pebl.train import TrainConfig
 
     for algo in args.algos:
@@ -103,43 +98,54 @@ def run_grid(args: argparse.Namespace, profile: Profile) -> None:
     for maze in args.mazes:
         if maze not in MAZES:
             raise PeblError(f"unknown maze {maze!r}; choose from {', '.join(MAZES)}")
-    seeds = args.seeds or profile.seeds
     steps = args.steps or profile.steps
     episodes = args.episodes or profile.episodes
-    results_dir = Path(args.results) / "runs"
-    results_dir.mkdir(parents=True, exist_ok=True)
-    for seed in seeds:
+    parallel = getattr(args, "backend", "local") != "local" or getattr(args, "jobs", 1) > 1
+    log_every = min(500, profile.eval_every, steps)
+    cfg = TrainConfig(steps=steps, seed=0, eval_episodes=episodes,
+                      eval_every=schedule(profile.eval_every, log_every, steps),
+                      eval_episodes_during=profile.eval_episodes_during,
+                      checkpoint_every=schedule(profile.checkpoint_every, log_every, steps),
+                      log_every=log_every, device=args.device,
+                      progress=not (args.no_progress or parallel),
+                      compile=args.compile, precision=args.precision)
+    specs = []
+    for seed in args.seeds or profile.seeds:
         for maze in args.mazes:
             size = (profile.dataset_steps or DEFAULT_STEPS)[maze]
             dataset = Path(args.data_dir) / f"maze2d-{maze}-v1_seed0_n{size}.hdf5"
+            build = partial(make_maze2d_dataset, maze, size, 0, dataset, "sparse",
+                            progress=not args.no_progress)
             for algo in args.algos:
-                out = results_dir / f"{run_name(maze, algo, seed)}.json"
-                if reuse_result(out, steps, episodes):
-                    continue
-                if not dataset.exists():
-                    make_maze2d_dataset(maze, size, 0, dataset, "sparse",
-                                        progress=not args.no_progress)
                 _, config_cls, _ = REGISTRY[algo]
                 fields = set(config_cls.__dataclass_fields__)
-                overrides = {k: v for k, v in profile.overrides if k in fields}
-                log_every = min(500, profile.eval_every, steps)
-                cfg = TrainConfig(steps=steps, seed=seed, eval_episodes=episodes,
-                                  eval_every=schedule(profile.eval_every, log_every, steps),
-                                  eval_episodes_during=profile.eval_episodes_during,
-                                  checkpoint_every=schedule(profile.checkpoint_every, log_every,
-                                                            steps),
-                                  log_every=log_every, device=args.device,
-                                  progress=not args.no_progress,
-                                  compile=args.compile, precision=args.precision)
                 run_dir = Path(args.runs_dir) / args.profile / maze / f"seed{seed}" / algo
-                result = run_training(algo, dataset, run_dir, cfg, overrides,
-                                      env=f"maze2d:{maze}")
-                result["profile"] = args.profile
-                result["metrics_csv"] = str(run_dir / "metrics.csv")
-                keep_metrics(run_dir / "metrics.csv", Path(args.results), out.stem)
-                write_json(out, result)
-                print(f"{maze} seed={seed} ", end="")
-                print_result(result)
+                name = run_name(maze, algo, seed)
+                specs.append(RunSpec(
+                    name=name, algo=algo, dataset=dataset, build=build, run_dir=run_dir,
+                    result=Path(args.results) / "runs" / f"{name}.json",
+                    train_config=replace(cfg, seed=seed),
+                    overrides={k: v for k, v in profile.overrides if k in fields},
+                    env=f"maze2d:{maze}",
+                    extra={"profile": args.profile,
+                           "metrics_csv": str(run_dir / "metrics.csv")},
+                    metrics_dir=Path(args.results)))
+    return specs
+
+
+def planned_runs(args: argparse.Namespace, profile: Profile) -> list[tuple[Path, str, int]]:
+    """Every run of the grid as (result file, algorithm, gradient steps), in running order."""
+    return [(s.result, s.algo, s.train_config.steps) for s in run_specs(args, profile)]
+
+
+def run_grid(args: argparse.Namespace, profile: Profile) -> int:
+    """Run the grid on the chosen backend (``pebl.experiments.backends``); returns the number
+    of failed runs."""
+    from pebl.experiments.backends import execute_grid
+
+    episodes = args.episodes or profile.episodes
+    return execute_grid(run_specs(args, profile), args,
+                        lambda s: reuse_result(s.result, s.train_config.steps, episodes))
 
 
 # --------------------------------------------------------------------------- aggregation

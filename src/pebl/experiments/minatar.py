@@ -2,7 +2,7 @@
 
 Grid: games x epsilons x seeds x algorithms. Each (game, epsilon, seed) has its own data set
 (50 000 epsilon-greedy steps of the committed expert, data seed 10000 + 1000*seed + round(100*eps)),
-shared by all algorithms. Each run writes one result JSON (SPEC §9) to
+shared by all algorithms. Each run writes one result JSON (docs/results-layout.md) to
 ``results/minatar/<profile>/runs/`` and keeps its training metrics in ``metrics/`` beside it;
 rerunning the command skips finished runs and resumes a killed one. ``pebl plot minatar
 --profile P`` (also run at the end of the grid) aggregates them into a table and figures
@@ -14,15 +14,13 @@ from __future__ import annotations
 import argparse
 import json
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from pebl.errors import PeblError
 from pebl.experiments.grid import (
-    dataset_lock,
     float_list,
     int_list,
-    keep_metrics,
     name_list,
     reuse_result,
     schedule,
@@ -32,10 +30,10 @@ from pebl.experiments.stats import bootstrap_ci
 
 ALGOS = ("bc", "ddqn", "bcq", "cql_discrete", "pebl_ddqn")
 # Named variants a grid may add with --algos (plotted when their results exist).
-VARIANTS = ("pebl_ddqn_frozen",)
+VARIANTS = ("pebl_ddqn_frozen", "pebl_ddqn_support")
 COLOURS = {"bc": "tab:green", "ddqn": "tab:red", "bcq": "tab:orange", "cql_discrete": "tab:brown",
            "pebl_ddqn": "tab:blue",
-           "pebl_ddqn_frozen": "tab:purple"}
+           "pebl_ddqn_frozen": "tab:purple", "pebl_ddqn_support": "tab:olive"}
 GAMES = ("breakout", "space_invaders")
 THESIS_EPSILONS = (0.0, 0.05, 0.1, 0.2, 0.33, 0.5, 0.66, 0.8, 1.0)
 
@@ -97,31 +95,17 @@ def add_grid_arguments(p: argparse.ArgumentParser) -> None:
                         "and figures, so they never mix with the default configuration's")
 
 
-def planned_runs(args: argparse.Namespace, prof: Profile) -> list[tuple[Path, str, int]]:
-    """Every run of the grid as (result file, algorithm, gradient steps), in running order."""
-    tag = getattr(args, "tag", None)
-    steps = args.steps or prof.steps
-    runs = []
-    for seed in args.seeds or prof.seeds:
-        for eps in args.epsilons or prof.epsilons:
-            for game in args.games:
-                for algo in args.algos:
-                    label = f"{algo}-{tag}" if tag else algo
-                    name = run_name(game, label, eps, seed)
-                    runs.append((Path(args.results) / "runs" / f"{name}.json", algo, steps))
-    return runs
+def run_specs(args: argparse.Namespace, prof: Profile) -> list:
+    """The grid's runs as :class:`pebl.experiments.backends.RunSpec`, in running order."""
+    from functools import partial
 
-
-def run_grid(args: argparse.Namespace, prof: Profile) -> None:
     from pebl.algos import REGISTRY
-    from pebl.commands import make_minatar_dataset, print_result, run_training
+    from pebl.commands import make_minatar_dataset
     from pebl.config import parse_assignments
     from pebl.envs.minatar import GAMES as ALL_GAMES
-    from pebl.io import write_json
+    from pebl.experiments.backends import RunSpec
     from pebl.train import TrainConfig
 
-    epsilons = args.epsilons or prof.epsilons
-    seeds = args.seeds or prof.seeds
     steps = args.steps or prof.steps
     episodes = args.episodes or prof.episodes
     for algo in args.algos:
@@ -137,46 +121,52 @@ def run_grid(args: argparse.Namespace, prof: Profile) -> None:
         raise PeblError("--set changes the algorithm: name the ablation with --tag")
     if tag is not None and not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9.=+]*", tag):
         raise PeblError(f"--tag {tag!r}: use letters, digits and . = + only")
-    results_dir = Path(args.results) / "runs"
-    results_dir.mkdir(parents=True, exist_ok=True)
-    total = len(planned_runs(args, prof))
-    done = 0
-    for seed in seeds:
-        for eps in epsilons:
+    parallel = getattr(args, "backend", "local") != "local" or getattr(args, "jobs", 1) > 1
+    log_every = min(500, steps)
+    cfg = TrainConfig(steps=steps, seed=0, eval_episodes=episodes,
+                      checkpoint_every=schedule(prof.checkpoint_every, log_every, steps),
+                      log_every=log_every, device=args.device,
+                      progress=not (args.no_progress or parallel),
+                      compile=args.compile, precision=args.precision)
+    extra = {"profile": args.profile} | ({"tag": tag, "overrides": overrides} if tag else {})
+    specs = []
+    for seed in args.seeds or prof.seeds:
+        for eps in args.epsilons or prof.epsilons:
             for game in args.games:
                 dataset = (Path(args.data_dir)
                            / f"{game}_eps{eps:g}_seed{seed}_n{prof.dataset_steps}.hdf5")
+                expert = (str(Path(args.expert_dir) / f"{game}.pt") if args.expert_dir
+                          else "builtin")
+                build = partial(make_minatar_dataset, game, eps, prof.dataset_steps,
+                                data_seed(seed, eps), dataset, expert,
+                                progress=not args.no_progress)
                 for algo in args.algos:
-                    done += 1
                     label = f"{algo}-{tag}" if tag else algo
-                    out = results_dir / f"{run_name(game, label, eps, seed)}.json"
-                    if reuse_result(out, steps, episodes):
-                        continue
-                    with dataset_lock(dataset):  # built once, never by two workers at once
-                        if not dataset.exists():
-                            expert = (str(Path(args.expert_dir) / f"{game}.pt")
-                                      if args.expert_dir else "builtin")
-                            make_minatar_dataset(game, eps, prof.dataset_steps,
-                                                 data_seed(seed, eps), dataset, expert,
-                                                 progress=not args.no_progress)
-                    log_every = min(500, steps)
-                    cfg = TrainConfig(steps=steps, seed=seed, eval_episodes=episodes,
-                                      checkpoint_every=schedule(prof.checkpoint_every, log_every,
-                                                                steps),
-                                      log_every=log_every, device=args.device,
-                                      progress=not args.no_progress,
-                                      compile=args.compile, precision=args.precision)
-                    run_dir = (Path(args.runs_dir) / args.profile / game / f"eps{eps:g}"
-                               / f"seed{seed}" / label)
-                    result = run_training(algo, dataset, run_dir, cfg, overrides)
-                    result["profile"] = args.profile
-                    if tag:
-                        result["tag"] = tag
-                        result["overrides"] = overrides
-                    keep_metrics(run_dir / "metrics.csv", Path(args.results), out.stem)
-                    write_json(out, result)
-                    print(f"[{done}/{total}] {game} eps={eps:g} seed={seed} ", end="")
-                    print_result(result)
+                    name = run_name(game, label, eps, seed)
+                    specs.append(RunSpec(
+                        name=name, algo=algo, dataset=dataset, build=build,
+                        run_dir=(Path(args.runs_dir) / args.profile / game / f"eps{eps:g}"
+                                 / f"seed{seed}" / label),
+                        result=Path(args.results) / "runs" / f"{name}.json",
+                        train_config=replace(cfg, seed=seed), overrides=overrides,
+                        extra=extra, metrics_dir=Path(args.results)))
+    return specs
+
+
+def planned_runs(args: argparse.Namespace, prof: Profile) -> list[tuple[Path, str, int]]:
+    """Every run of the grid as (result file, algorithm, gradient steps), in running order."""
+    return [(s.result, s.algo, s.train_config.steps) for s in run_specs(args, prof)]
+
+
+def run_grid(args: argparse.Namespace, prof: Profile) -> int:
+    """Run the grid on the chosen backend (``pebl.experiments.backends``); returns the number
+    of failed runs."""
+    from pebl.experiments.backends import execute_grid
+
+    episodes = args.episodes or prof.episodes
+    specs = run_specs(args, prof)
+    return execute_grid(specs, args, lambda s: reuse_result(s.result, s.train_config.steps,
+                                                            episodes))
 
 
 # --------------------------------------------------------------------------- aggregation

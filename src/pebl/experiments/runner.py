@@ -19,6 +19,7 @@ from pathlib import Path
 
 from pebl.commands import speed_arguments
 from pebl.errors import PeblError
+from pebl.experiments.backends import add_backend_arguments, check_backend_arguments
 
 EXPERIMENTS = {"minatar": "pebl.experiments.minatar", "maze2d": "pebl.experiments.maze2d"}
 
@@ -49,6 +50,7 @@ def experiment_arguments(p: argparse.ArgumentParser) -> None:
                        help=PROFILE_HELP + " (required: without it the thesis protocol's "
                        "plan is printed and nothing runs)")
         module.add_grid_arguments(q)
+        add_backend_arguments(q)
         q.add_argument("--device", default="cpu")
         speed_arguments(q)
         q.add_argument("--no-progress", action="store_true")
@@ -90,11 +92,13 @@ def experiment_main(args: argparse.Namespace) -> int:
                         "(--profile thesis runs the plan above)")
     args.results = str(results_dir(args.name, args.profile, args.results))
     prof = module.PROFILES[args.profile]
+    check_backend_arguments(args)
     print(f"pebl experiment {args.name} --profile {args.profile}: "
           f"{describe_plan(args.name, module.planned_runs(args, prof))}", flush=True)
-    module.run_grid(args, prof)
-    print(json.dumps(module.aggregate(Path(args.results))))
-    return 0
+    failed = module.run_grid(args, prof)
+    if any(Path(args.results, "runs").glob("*.json")):
+        print(json.dumps(module.aggregate(Path(args.results))))
+    return 1 if failed else 0
 
 
 def plot_arguments(p: argparse.ArgumentParser) -> None:

@@ -65,6 +65,7 @@ class EnsembleQNetwork(nn.Module):
         hidden: Sequence[int],
         prior_scale: float,
         prior_torso: str = "shared",
+        imitation: bool = False,
     ) -> None:
         super().__init__()
         if prior_torso not in self.PRIOR_TORSOS:
@@ -77,9 +78,13 @@ class EnsembleQNetwork(nn.Module):
         self.prior_torso = None
         if prior_torso == "frozen":  # built last: the shared variant's initialisation is unchanged
             self.prior_torso = make_torso(obs_shape).requires_grad_(False)
+        # An imitation head on the same torso: logits of the behaviour policy (PEBL DDQN's
+        # support filter); built after everything else, so the other weights are unchanged.
+        self.imitation = mlp(self.torso.out_features, hidden, n_actions) if imitation else None
 
     def trainable_parameters(self) -> list[nn.Parameter]:
-        return list(self.torso.parameters()) + self.heads.trainable_parameters()
+        extra = list(self.imitation.parameters()) if self.imitation is not None else []
+        return list(self.torso.parameters()) + self.heads.trainable_parameters() + extra
 
     @torch.no_grad()
     def prior_values(self, obs: Tensor) -> Tensor:
@@ -89,8 +94,17 @@ class EnsembleQNetwork(nn.Module):
 
     def forward(self, obs: Tensor, prior: Tensor | None = None) -> Tensor:
         """``prior``: the frozen torso's ``prior_values(obs)``, when already known."""
+        return self.values_and_logits(obs, prior)[0]
+
+    def values_and_logits(
+        self, obs: Tensor, prior: Tensor | None = None
+    ) -> tuple[Tensor, Tensor | None]:
+        """Q heads ``[H, B, |A|]`` and the imitation logits ``[B, |A|]`` (None without the
+        imitation head) from one pass of the torso."""
+        features = self.torso(obs)
+        logits = self.imitation(features) if self.imitation is not None else None
         if self.prior_torso is None:
-            return self.heads(self.torso(obs))
+            return self.heads(features), logits
         if prior is None:
             prior = self.prior_values(obs)
-        return self.heads.trainable(self.torso(obs)) + prior
+        return self.heads.trainable(features) + prior, logits
