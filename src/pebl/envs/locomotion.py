@@ -30,7 +30,11 @@ def gym_id(task: str) -> str:
 
 
 def make_locomotion(task: str, max_episode_steps: int | None = None) -> gym.Env:
-    """The Gymnasium environment of ``task`` with its 1000-step limit (or ``max_episode_steps``)."""
+    """The Gymnasium environment of ``task`` with its 1000-step limit (or ``max_episode_steps``),
+    which it also states as ``max_episode_steps`` like pebl's other environments."""
+    limit = max_episode_steps or MAX_EPISODE_STEPS
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # -v4's deprecation notice: chosen on purpose, see above
-        return gym.make(gym_id(task), max_episode_steps=max_episode_steps or MAX_EPISODE_STEPS)
+        env = gym.make(gym_id(task), max_episode_steps=limit)
+    env.max_episode_steps = limit
+    return env

@@ -21,7 +21,8 @@ from pebl.commands import speed_arguments
 from pebl.errors import PeblError
 from pebl.experiments.backends import add_backend_arguments, check_backend_arguments
 
-EXPERIMENTS = {"minatar": "pebl.experiments.minatar", "maze2d": "pebl.experiments.maze2d"}
+EXPERIMENTS = {"minatar": "pebl.experiments.minatar", "maze2d": "pebl.experiments.maze2d",
+               "locomotion": "pebl.experiments.locomotion"}
 
 
 def results_dir(name: str, profile: str, given: str | None) -> Path:

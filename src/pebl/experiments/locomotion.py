@@ -1,0 +1,295 @@
+"""Thesis Table 7.2 on MuJoCo locomotion: PEBL SAC, SAC, BC, BCQ and CQL on pebl's own
+D4RL-style data sets (halfcheetah / hopper / walker2d x medium / expert, and random /
+medium-replay with ``--kinds``).
+
+Each (task, kind) has one data set, regenerated with D4RL's recipe from the SAC run committed
+under ``results/locomotion/experts/<task>/`` (data seed 0, ``pebl.collect.locomotion``); each
+(task, kind, algorithm, seed) run trains on it and writes one result JSON
+(docs/results-layout.md) with the final-step normalised score and the over-estimation at s0
+to ``results/locomotion/<profile>/runs/``. Rerunning skips finished runs and resumes killed
+ones; every backend of ``pebl.experiments.backends`` runs it. ``pebl plot locomotion``
+aggregates them into a table beside the thesis's Table 7.2 and the public anchors, and a
+learning-curve figure (one line per algorithm, the band spanning its seeds).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from pebl.errors import PeblError
+from pebl.experiments.grid import int_list, name_list, reuse_result, schedule, speed_label
+from pebl.experiments.stats import bootstrap_ci
+
+TASKS = ("halfcheetah", "hopper", "walker2d")
+KINDS = ("random", "medium", "medium-replay", "expert")
+ALGOS = ("pebl_sac", "sac", "bc_gaussian", "bcq_vae", "cql")
+NAMES = {"pebl_sac": "PEBL SAC", "sac": "SAC", "bc_gaussian": "BC", "bcq_vae": "BCQ",
+         "cql": "CQL"}
+
+# Thesis Table 7.2 (normalised, D4RL -v0/-v2 files; SAC / BC / BCQ from the D4RL paper, CQL
+# from its paper, PEBL SAC the thesis's own), per kind: (halfcheetah, hopper, walker2d).
+THESIS: dict[str, dict[str, tuple[float | None, ...]]] = {
+    "sac": {"random": (30.5, 11.3, 4.1), "medium": (-4.3, 0.8, 0.9),
+            "medium-replay": (1.9, 3.5, 1.9), "expert": (-1.9, 0.7, -0.3)},
+    "bc_gaussian": {"random": (2.1, 1.6, 9.8), "medium": (36.1, 29.0, 6.6),
+                    "medium-replay": (38.4, 11.8, 11.3), "expert": (107.0, 109.0, 125.7)},
+    "bcq_vae": {"random": (2.2, 10.6, 4.9), "medium": (40.7, 54.5, 53.1),
+                "medium-replay": (38.2, 33.1, 15.0), "expert": (None, None, None)},
+    "cql": {"random": (35.4, 10.8, 7.0), "medium": (44.4, 86.6, 74.5),
+            "medium-replay": (46.2, 48.6, 32.6), "expert": (104.0, 109.9, 121.6)},
+    "pebl_sac": {"random": (35.7, 9.5, 3.6), "medium": (61.5, 53.2, 55.9),
+                 "medium-replay": (57.5, 37.8, 26.3), "expert": (3.6, 2.5, 3.9)},
+}
+# Public anchors on D4RL -v2 (normalised): EDAC (An et al. 2021, its paper) and PBRL (Bai et
+# al. 2022, its Table 1); docs/data.md.
+ANCHORS: dict[str, dict[str, tuple[float, ...]]] = {
+    "EDAC": {"random": (28.4, 25.3, 16.6), "medium": (65.9, 101.6, 92.5),
+             "medium-replay": (61.3, 101.0, 87.1), "expert": (106.8, 110.1, 115.1)},
+    "PBRL": {"medium": (57.9, 75.3, 89.6), "expert": (92.4, 110.5, 108.3)},
+}
+
+
+@dataclass(frozen=True)
+class Profile:
+    steps: int
+    seeds: tuple[int, ...]
+    episodes: int
+    eval_every: int
+    eval_episodes_during: int
+    kinds: tuple[str, ...] = ("medium", "expert")
+    dataset_size: int = 1_000_000
+    overrides: tuple[tuple[str, str], ...] = ()  # applied to every algorithm with the field
+    checkpoint_every: int = 5_000
+
+
+PROFILES = {
+    # The thesis protocol: D4RL's four kinds, 1M gradient steps, 100 final episodes.
+    "thesis": Profile(1_000_000, (0, 1, 2), 100, 50_000, 10, KINDS),
+    # What this 2-core machine runs: see results/locomotion/README.md.
+    "small": Profile(50_000, (0, 1), 10, 10_000, 5),
+    # For tests and smoke runs only.
+    "tiny": Profile(40, (0,), 1, 20, 1, ("expert",), 2_000,
+                    (("heads", "3"), ("hidden", "16,16"), ("actor_hidden", "16,16")),
+                    checkpoint_every=20),
+}
+
+
+def run_name(task: str, kind: str, algo: str, seed: int) -> str:
+    return f"{task}-{kind}_{algo}_seed{seed}"
+
+
+def thesis_score(algo: str, task: str, kind: str) -> float | None:
+    scores = THESIS.get(algo, {}).get(kind)
+    return None if scores is None else scores[TASKS.index(task)]
+
+
+def add_grid_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--tasks", type=name_list, default=TASKS, help="comma-separated")
+    p.add_argument("--kinds", type=name_list, default=None,
+                   help="comma-separated data-set kinds (default: the profile's)")
+    p.add_argument("--algos", type=name_list, default=ALGOS, help="comma-separated")
+    p.add_argument("--seeds", type=int_list, default=None)
+    p.add_argument("--steps", type=int, default=None)
+    p.add_argument("--episodes", type=int, default=None)
+    p.add_argument("--policy-root", default="results/locomotion/experts",
+                   help="the SAC runs the data sets come from: <root>/<task>/")
+    p.add_argument("--data-dir", default="data/locomotion")
+    p.add_argument("--runs-dir", default="runs/locomotion")
+    p.add_argument("--results", default=None, help="default: results/locomotion/<profile>")
+
+
+def build_dataset(name: str, policy_dir: Path, out: Path, size: int, progress: bool) -> None:
+    """Generate ``mujoco:<name>`` (data seed 0) and write it (gzip HDF5)."""
+    from pebl.collect.locomotion import generate_locomotion
+    from pebl.data import save_hdf5
+
+    save_hdf5(generate_locomotion(name, 0, policy_dir, size, progress=progress), out,
+              compression="gzip")
+
+
+def run_specs(args: argparse.Namespace, profile: Profile) -> list:
+    """The grid's runs as :class:`pebl.experiments.backends.RunSpec`, in running order."""
+    from functools import partial
+
+    from pebl.algos import REGISTRY
+    from pebl.experiments.backends import RunSpec
+    from pebl.train import TrainConfig
+
+    kinds = args.kinds or profile.kinds
+    for algo in args.algos:
+        if algo not in REGISTRY or REGISTRY[algo][2] != "continuous":
+            raise PeblError(f"unknown algorithm {algo!r}; choose from {', '.join(ALGOS)}")
+    for task in args.tasks:
+        if task not in TASKS:
+            raise PeblError(f"unknown task {task!r}; choose from {', '.join(TASKS)}")
+    for kind in kinds:
+        if kind not in KINDS:
+            raise PeblError(f"unknown data-set kind {kind!r}; choose from {', '.join(KINDS)}")
+    steps = args.steps or profile.steps
+    episodes = args.episodes or profile.episodes
+    parallel = getattr(args, "backend", "local") != "local" or getattr(args, "jobs", 1) > 1
+    log_every = min(500, profile.eval_every, steps)
+    cfg = TrainConfig(steps=steps, seed=0, eval_episodes=episodes,
+                      eval_every=schedule(profile.eval_every, log_every, steps),
+                      eval_episodes_during=profile.eval_episodes_during,
+                      checkpoint_every=schedule(profile.checkpoint_every, log_every, steps),
+                      log_every=log_every, device=args.device,
+                      progress=not (args.no_progress or parallel),
+                      compile=args.compile, precision=args.precision)
+    specs = []
+    for seed in args.seeds or profile.seeds:
+        for task in args.tasks:
+            for kind in kinds:
+                name = f"{task}-{kind}"
+                dataset = Path(args.data_dir) / f"{name}_seed0_n{profile.dataset_size}.hdf5"
+                build = partial(build_dataset, name, Path(args.policy_root) / task, dataset,
+                                profile.dataset_size, not args.no_progress)
+                for algo in args.algos:
+                    _, config_cls, _ = REGISTRY[algo]
+                    fields = set(config_cls.__dataclass_fields__)
+                    run = run_name(task, kind, algo, seed)
+                    specs.append(RunSpec(
+                        name=run, algo=algo, dataset=dataset, build=build,
+                        run_dir=Path(args.runs_dir) / args.profile / name / f"seed{seed}" / algo,
+                        result=Path(args.results) / "runs" / f"{run}.json",
+                        train_config=replace(cfg, seed=seed),
+                        overrides={k: v for k, v in profile.overrides if k in fields},
+                        env=f"mujoco:{task}", extra={"profile": args.profile, "kind": kind},
+                        metrics_dir=Path(args.results)))
+    return specs
+
+
+def planned_runs(args: argparse.Namespace, profile: Profile) -> list[tuple[Path, str, int]]:
+    """Every run of the grid as (result file, algorithm, gradient steps), in running order."""
+    return [(s.result, s.algo, s.train_config.steps) for s in run_specs(args, profile)]
+
+
+def run_grid(args: argparse.Namespace, profile: Profile) -> int:
+    """Run the grid on the chosen backend; returns the number of failed runs."""
+    from pebl.experiments.backends import execute_grid
+
+    episodes = args.episodes or profile.episodes
+    return execute_grid(run_specs(args, profile), args,
+                        lambda s: reuse_result(s.result, s.train_config.steps, episodes))
+
+
+# --------------------------------------------------------------------------- aggregation
+def _cell(r: dict) -> tuple[str, str]:
+    return r["env"].partition(":")[2], r.get("kind") or r["dataset"].get("kind")
+
+
+def aggregate(results: Path) -> dict:
+    """``summary.json``, ``summary.md`` (beside Table 7.2 and the anchors) and ``curves.png``."""
+    from pebl.io import atomic_path, write_json
+
+    rows = [json.loads(p.read_text()) for p in sorted((results / "runs").glob("*.json"))]
+    if not rows:
+        raise PeblError(f"no result files under {results / 'runs'}")
+    cells: dict[tuple[str, str, str], list[dict]] = {}
+    for r in rows:
+        task, kind = _cell(r)
+        cells.setdefault((task, kind, r["algo"]), []).append(r)
+    summary = []
+    for (task, kind, algo), runs in sorted(cells.items()):
+        score = bootstrap_ci([r["normalized_score"] for r in runs])
+        over = [r["overestimation"]["mean"] for r in runs if r.get("overestimation")]
+        summary.append({
+            "task": task, "kind": kind, "algo": algo, "seeds": sorted(r["seed"] for r in runs),
+            "gradient_steps": sorted({r["gradient_steps"] for r in runs}),
+            "episodes": sorted({r["episodes"] for r in runs}),
+            "normalized_score_mean": score[0], "normalized_score_ci95": [score[1], score[2]],
+            "overestimation_mean": sum(over) / len(over) if over else None,
+            "speed_options": sorted({speed_label(r) for r in runs}),
+            "thesis": thesis_score(algo, task, kind),
+        })
+    write_json(results / "summary.json", summary)
+    with atomic_path(results / "summary.md") as tmp:
+        tmp.write_text(summary_table(summary))
+    _curves(rows, results)
+    return {"cells": len(summary), "runs": len(rows)}
+
+
+def summary_table(summary: list[dict]) -> str:
+    """Table 7.2's layout: one row per (kind, task), one column per algorithm, each cell
+    ``pebl's score ± half its seed interval (thesis)``, then the public anchors."""
+    by = {(e["kind"], e["task"], e["algo"]): e for e in summary}
+    algos = [a for a in ALGOS if any(k[2] == a for k in by)]
+    steps = sorted({s for e in summary for s in e["gradient_steps"]})
+    lines = [f"Normalised final score, mean over seeds ± half the 95 % bootstrap interval "
+             f"(thesis Table 7.2 in brackets); {'/'.join(map(str, steps))} gradient steps.", "",
+             "| data set | " + " | ".join(NAMES.get(a, a) for a in algos) + " | "
+             + " | ".join(ANCHORS) + " |", "|---|" + "---:|" * (len(algos) + len(ANCHORS))]
+    for kind in KINDS:
+        for task in TASKS:
+            if not any((kind, task, a) in by for a in algos):
+                continue
+            row = []
+            for algo in algos:
+                e = by.get((kind, task, algo))
+                thesis = thesis_score(algo, task, kind)
+                tag = "" if thesis is None else f" ({thesis:.1f})"
+                if e is None:
+                    row.append("—" + tag)
+                    continue
+                low, high = e["normalized_score_ci95"]
+                row.append(f"{e['normalized_score_mean']:.1f} ± {(high - low) / 2:.1f}{tag}")
+            anchors = [ANCHORS[n].get(kind) for n in ANCHORS]
+            row += ["—" if a is None else f"{a[TASKS.index(task)]:.1f}" for a in anchors]
+            lines.append(f"| {task}-{kind} | " + " | ".join(row) + " |")
+    lines += ["", "| data set | algorithm | seeds | episodes | over-estimation at s₀ | update |",
+              "|---|---|---:|---|---:|---|"]
+    for e in summary:
+        over = "—" if e["overestimation_mean"] is None else f"{e['overestimation_mean']:+.1f}"
+        lines.append(f"| {e['task']}-{e['kind']} | {NAMES.get(e['algo'], e['algo'])} | "
+                     f"{len(e['seeds'])} | {'/'.join(map(str, e['episodes']))} | {over} | "
+                     f"{', '.join(e['speed_options'])} |")
+    return "\n".join(lines) + "\n"
+
+
+def _curves(rows: list[dict], results: Path) -> None:
+    """``curves.png``: normalised score against steps, one panel per data set, one line per
+    algorithm (mean over seeds) with a band from the lowest to the highest seed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from pebl.envs.scores import normalized_score
+    from pebl.io import atomic_path
+
+    panels = sorted({_cell(r) for r in rows}, key=lambda c: (KINDS.index(c[1])
+                                                            if c[1] in KINDS else 9, c[0]))
+    cols = min(3, len(panels))
+    nrows = (len(panels) + cols - 1) // cols
+    fig, axes = plt.subplots(nrows, cols, figsize=(4.6 * cols, 3.4 * nrows), squeeze=False)
+    for ax, (task, kind) in zip(axes.flat, panels, strict=False):
+        for i, algo in enumerate(ALGOS):
+            curves = []
+            for r in rows:
+                if _cell(r) == (task, kind) and r["algo"] == algo and r.get("learning_curve"):
+                    curves.append({c["step"]: normalized_score(r["env"], c["return_mean"])
+                                   for c in r["learning_curve"]})
+            if not curves:
+                continue
+            steps = sorted(set.intersection(*(set(c) for c in curves)))
+            values = np.array([[c[s] for s in steps] for c in curves])
+            ax.plot(steps, values.mean(0), color=f"C{i}",
+                    label=f"{NAMES[algo]} ({len(curves)} seed{'s' if len(curves) > 1 else ''})")
+            if len(curves) > 1:
+                ax.fill_between(steps, values.min(0), values.max(0), color=f"C{i}", alpha=0.2)
+        ax.set(title=f"{task}-{kind}", xlabel="gradient steps", ylabel="normalised score")
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
+    for ax in list(axes.flat)[len(panels):]:
+        ax.axis("off")
+    fig.tight_layout()
+    with atomic_path(results / "curves.png") as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+
+
+__all__ = ["PROFILES", "aggregate", "run_grid", "add_grid_arguments", "planned_runs"]

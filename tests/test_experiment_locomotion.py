@@ -1,0 +1,54 @@
+"""The locomotion grid (thesis Table 7.2) end to end at the 'tiny' profile."""
+
+import json
+
+import torch
+
+from pebl.cli import main
+
+
+def _policy_root(tmp_path):
+    """results/locomotion/experts/<task>/expert.pt as the collector writes it (random actor)."""
+    from pebl.collect.sac_online import OnlineSACConfig, save_policy
+    from pebl.nets.policies import SquashedGaussianActor
+
+    root = tmp_path / "experts"
+    torch.manual_seed(0)
+    actor = SquashedGaussianActor(11, 3, (16, 16), "relu")
+    save_policy(root / "hopper" / "expert.pt", actor.state_dict(),
+                OnlineSACConfig(task="hopper", hidden=(16, 16)), {"step": 1000})
+    return root
+
+
+def test_tiny_locomotion_grid_runs_resumes_and_aggregates(tmp_path):
+    args = ["experiment", "locomotion", "--profile", "tiny", "--tasks", "hopper",
+            "--algos", "sac,bc_gaussian", "--policy-root", str(_policy_root(tmp_path)),
+            "--data-dir", str(tmp_path / "data"), "--runs-dir", str(tmp_path / "runs"),
+            "--results", str(tmp_path / "results"), "--no-progress"]
+    assert main(args) == 0
+    runs = sorted((tmp_path / "results" / "runs").glob("*.json"))
+    assert [p.stem for p in runs] == ["hopper-expert_bc_gaussian_seed0", "hopper-expert_sac_seed0"]
+    sac = json.loads(runs[1].read_text())
+    assert sac["env"] == "mujoco:hopper" and sac["kind"] == "expert"
+    assert sac["normalized_score"] is not None and sac["gradient_steps"] == 40
+    assert sac["overestimation"]["mean"] is not None  # the start-value check
+    summary = (tmp_path / "results" / "summary.md").read_text()
+    row = next(line for line in summary.splitlines() if line.startswith("| hopper-expert |"))
+    assert "(0.7)" in row and "(109.0)" in row  # thesis Table 7.2's SAC and BC beside pebl's
+    header = next(line for line in summary.splitlines() if line.startswith("| data set |"))
+    assert "PEBL" not in header and "EDAC" in header  # only the algorithms that ran
+    assert (tmp_path / "results" / "curves.png").stat().st_size > 1000
+    before = {p: p.stat().st_mtime_ns for p in runs}
+    assert main(args) == 0  # finished runs are skipped
+    assert all(p.stat().st_mtime_ns == t for p, t in before.items())
+    assert main(["plot", "locomotion", "--results", str(tmp_path / "results")]) == 0
+
+
+def test_unknown_kind_or_task_is_one_line_before_any_work(tmp_path, capsys):
+    base = ["experiment", "locomotion", "--profile", "tiny", "--data-dir",
+            str(tmp_path / "data"), "--results", str(tmp_path / "r")]
+    assert main([*base, "--kinds", "medium-expert"]) == 2
+    assert "unknown data-set kind" in capsys.readouterr().err
+    assert main([*base, "--tasks", "ant"]) == 2
+    assert "unknown task" in capsys.readouterr().err
+    assert not (tmp_path / "data").exists()
