@@ -226,9 +226,33 @@ def aggregate(results: Path) -> dict:
             f"{fmt(e, 'overestimation_mean')} | {fmt(e, 'overestimation_lower')} |")
     with atomic_path(results / "summary.md") as tmp:
         tmp.write_text("\n".join(lines) + "\n")
+    if len({e["algo"] for e in summary}) > 1:
+        with atomic_path(results / "by_label.md") as tmp:
+            tmp.write_text(label_table(summary))
     _figures(summary, results)
     _value_curves(rows, results)
     return {"cells": len(summary), "runs": len(rows)}
+
+
+def label_table(summary: list[dict]) -> str:
+    """One row per run label (algorithm, variant or ablation tag), one column per (game, ε):
+    ``return (over-estimation of the ensemble mean)``, mean over the seeds present."""
+    cells = sorted({(e["game"], e["epsilon"]) for e in summary})
+    by = {(e["algo"], e["game"], e["epsilon"]): e for e in summary}
+    lines = ["| label | " + " | ".join(f"{g} ε={eps:g}" for g, eps in cells) + " | seeds |",
+             "|---|" + "---:|" * len(cells) + "---|"]
+    for label in sorted({e["algo"] for e in summary}):
+        row, seeds = [], set()
+        for game, eps in cells:
+            e = by.get((label, game, eps))
+            if e is None:
+                row.append("—")
+                continue
+            seeds.update(e["seeds"])
+            over = e.get("overestimation_mean")
+            row.append(f"{e['return_mean']:.2f}" + ("" if over is None else f" ({over:+.2f})"))
+        lines.append(f"| {label} | " + " | ".join(row) + f" | {sorted(seeds)} |")
+    return "\n".join(lines) + "\n"
 
 
 def _figures(summary: list[dict], results: Path) -> None:
