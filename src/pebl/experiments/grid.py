@@ -8,6 +8,7 @@ import fcntl
 import json
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 from pebl.errors import PeblError
 
@@ -81,3 +82,35 @@ def _list_of(kind: Callable[[str], object], what: str) -> Callable[[str], tuple]
 float_list = _list_of(float, "numbers")
 int_list = _list_of(int, "integers")
 name_list = _list_of(str, "names")
+
+
+def grid_train_config(args: argparse.Namespace, steps: int, episodes: int,
+                      checkpoint_every: int, eval_every: int = 0,
+                      eval_episodes_during: int = 10) -> Any:
+    """The :class:`pebl.train.TrainConfig` every run of a grid shares (seed 0; each run sets
+    its own): logs every 500 steps (or fewer), progress bars only for one run at a time."""
+    from pebl.train import TrainConfig
+
+    parallel = getattr(args, "backend", "local") != "local" or getattr(args, "jobs", 1) > 1
+    log_every = min(500, eval_every or 500, steps)
+    return TrainConfig(
+        steps=steps, seed=0, eval_episodes=episodes,
+        eval_every=schedule(eval_every, log_every, steps) if eval_every else 0,
+        eval_episodes_during=eval_episodes_during,
+        checkpoint_every=schedule(checkpoint_every, log_every, steps), log_every=log_every,
+        device=args.device, progress=not (args.no_progress or parallel),
+        compile=args.compile, precision=args.precision)
+
+
+def planned_from(specs: list) -> list[tuple[Path, str, int]]:
+    """(result file, algorithm, gradient steps) of each run spec, in running order."""
+    return [(s.result, s.algo, s.train_config.steps) for s in specs]
+
+
+def execute_specs(specs: list, args: argparse.Namespace, episodes: int) -> int:
+    """Run the specs on the chosen backend, skipping runs finished at this scale; returns the
+    number of failed runs."""
+    from pebl.experiments.backends import execute_grid
+
+    return execute_grid(specs, args,
+                        lambda s: reuse_result(s.result, s.train_config.steps, episodes))

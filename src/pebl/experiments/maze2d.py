@@ -19,10 +19,11 @@ from pathlib import Path
 
 from pebl.errors import PeblError
 from pebl.experiments.grid import (
+    execute_specs,
+    grid_train_config,
     int_list,
     name_list,
-    reuse_result,
-    schedule,
+    planned_from,
     speed_label,
 )
 from pebl.experiments.stats import bootstrap_ci
@@ -90,7 +91,6 @@ def run_specs(args: argparse.Namespace, profile: Profile) -> list:
     from pebl.algos import REGISTRY
     from pebl.collect.maze2d import DEFAULT_STEPS, make_maze2d_dataset
     from pebl.experiments.backends import RunSpec
-    from pebl.train import TrainConfig
 
     for algo in args.algos:
         if algo not in REGISTRY or REGISTRY[algo][2] != "continuous":
@@ -98,17 +98,9 @@ def run_specs(args: argparse.Namespace, profile: Profile) -> list:
     for maze in args.mazes:
         if maze not in MAZES:
             raise PeblError(f"unknown maze {maze!r}; choose from {', '.join(MAZES)}")
-    steps = args.steps or profile.steps
-    episodes = args.episodes or profile.episodes
-    parallel = getattr(args, "backend", "local") != "local" or getattr(args, "jobs", 1) > 1
-    log_every = min(500, profile.eval_every, steps)
-    cfg = TrainConfig(steps=steps, seed=0, eval_episodes=episodes,
-                      eval_every=schedule(profile.eval_every, log_every, steps),
-                      eval_episodes_during=profile.eval_episodes_during,
-                      checkpoint_every=schedule(profile.checkpoint_every, log_every, steps),
-                      log_every=log_every, device=args.device,
-                      progress=not (args.no_progress or parallel),
-                      compile=args.compile, precision=args.precision)
+    cfg = grid_train_config(args, args.steps or profile.steps,
+                            args.episodes or profile.episodes, profile.checkpoint_every,
+                            profile.eval_every, profile.eval_episodes_during)
     specs = []
     for seed in args.seeds or profile.seeds:
         for maze in args.mazes:
@@ -135,17 +127,13 @@ def run_specs(args: argparse.Namespace, profile: Profile) -> list:
 
 def planned_runs(args: argparse.Namespace, profile: Profile) -> list[tuple[Path, str, int]]:
     """Every run of the grid as (result file, algorithm, gradient steps), in running order."""
-    return [(s.result, s.algo, s.train_config.steps) for s in run_specs(args, profile)]
+    return planned_from(run_specs(args, profile))
 
 
 def run_grid(args: argparse.Namespace, profile: Profile) -> int:
     """Run the grid on the chosen backend (``pebl.experiments.backends``); returns the number
     of failed runs."""
-    from pebl.experiments.backends import execute_grid
-
-    episodes = args.episodes or profile.episodes
-    return execute_grid(run_specs(args, profile), args,
-                        lambda s: reuse_result(s.result, s.train_config.steps, episodes))
+    return execute_specs(run_specs(args, profile), args, args.episodes or profile.episodes)
 
 
 # --------------------------------------------------------------------------- aggregation

@@ -19,11 +19,12 @@ from pathlib import Path
 
 from pebl.errors import PeblError
 from pebl.experiments.grid import (
+    execute_specs,
     float_list,
+    grid_train_config,
     int_list,
     name_list,
-    reuse_result,
-    schedule,
+    planned_from,
     speed_label,
 )
 from pebl.experiments.stats import bootstrap_ci
@@ -104,7 +105,6 @@ def run_specs(args: argparse.Namespace, prof: Profile) -> list:
     from pebl.config import parse_assignments
     from pebl.envs.minatar import GAMES as ALL_GAMES
     from pebl.experiments.backends import RunSpec
-    from pebl.train import TrainConfig
 
     steps = args.steps or prof.steps
     episodes = args.episodes or prof.episodes
@@ -121,13 +121,7 @@ def run_specs(args: argparse.Namespace, prof: Profile) -> list:
         raise PeblError("--set changes the algorithm: name the ablation with --tag")
     if tag is not None and not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9.=+]*", tag):
         raise PeblError(f"--tag {tag!r}: use letters, digits and . = + only")
-    parallel = getattr(args, "backend", "local") != "local" or getattr(args, "jobs", 1) > 1
-    log_every = min(500, steps)
-    cfg = TrainConfig(steps=steps, seed=0, eval_episodes=episodes,
-                      checkpoint_every=schedule(prof.checkpoint_every, log_every, steps),
-                      log_every=log_every, device=args.device,
-                      progress=not (args.no_progress or parallel),
-                      compile=args.compile, precision=args.precision)
+    cfg = grid_train_config(args, steps, episodes, prof.checkpoint_every)
     extra = {"profile": args.profile} | ({"tag": tag, "overrides": overrides} if tag else {})
     specs = []
     for seed in args.seeds or prof.seeds:
@@ -155,18 +149,13 @@ def run_specs(args: argparse.Namespace, prof: Profile) -> list:
 
 def planned_runs(args: argparse.Namespace, prof: Profile) -> list[tuple[Path, str, int]]:
     """Every run of the grid as (result file, algorithm, gradient steps), in running order."""
-    return [(s.result, s.algo, s.train_config.steps) for s in run_specs(args, prof)]
+    return planned_from(run_specs(args, prof))
 
 
 def run_grid(args: argparse.Namespace, prof: Profile) -> int:
     """Run the grid on the chosen backend (``pebl.experiments.backends``); returns the number
     of failed runs."""
-    from pebl.experiments.backends import execute_grid
-
-    episodes = args.episodes or prof.episodes
-    specs = run_specs(args, prof)
-    return execute_grid(specs, args, lambda s: reuse_result(s.result, s.train_config.steps,
-                                                            episodes))
+    return execute_specs(run_specs(args, prof), args, args.episodes or prof.episodes)
 
 
 # --------------------------------------------------------------------------- aggregation
