@@ -1,6 +1,8 @@
 """The ``pebl`` command. Thin: it parses arguments and calls the library.
 
 Every failure caused by user input prints one line ``pebl: error: ...`` and exits with code 2.
+An interrupt (SIGINT, or SIGTERM during training) prints one line ``pebl: interrupted ...``
+and exits with ``128 + signal`` (130, 143).
 """
 
 from __future__ import annotations
@@ -9,7 +11,7 @@ import argparse
 import sys
 from collections.abc import Callable, Sequence
 
-from pebl.errors import PeblError
+from pebl.errors import PeblError, one_line
 
 
 class _Parser(argparse.ArgumentParser):
@@ -54,7 +56,7 @@ def _add(
 # (command, help, where its add-arguments and main functions live)
 COMMANDS: list[tuple[str, str, str]] = [
     ("demo", "the main job: a small Breakout data set, PEBL DDQN vs DDQN, in minutes",
-     "pebl.commands:demo"),
+     "pebl.demo"),
     ("make-data", "generate an epsilon-greedy MinAtar data set from an expert",
      "pebl.commands:make_data"),
     ("inspect", "validate a data set file and print its summary", "pebl.commands:inspect"),
@@ -65,6 +67,10 @@ COMMANDS: list[tuple[str, str, str]] = [
      "actions", "pebl.commands:ensemble_stats"),
     ("predict", "a trained policy's actions, values, uncertainty and OOD flags for an .npy "
      "batch of observations (no environment)", "pebl.predict:predict"),
+    ("report", "an uncertainty report of a policy on a data set (HTML + JSON): sigma at data "
+     "vs policy actions, OOD share, FQE value (no environment)", "pebl.report"),
+    ("ope", "off-policy evaluation by fitted-Q evaluation: a policy's value at a data set's "
+     "initial states, with a bootstrap confidence interval (no environment)", "pebl.ope"),
     ("export", "export a trained policy as TorchScript or ONNX (outputs: action, mean, std, "
      "lower bound, OOD flag)", "pebl.export:export"),
     ("train-expert", "train an online DQN expert for a MinAtar game (resumable)",
@@ -101,11 +107,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         code = args._run(args)
         return int(code or 0)
     except PeblError as exc:
-        print(f"pebl: error: {exc}", file=sys.stderr)
+        # one_line: a message quoting a library's (torch, h5py) may span lines; the CLI's never
+        print(f"pebl: error: {one_line(exc, 2000)}", file=sys.stderr)
         return exc.exit_code
-    except KeyboardInterrupt:
-        print("pebl: interrupted", file=sys.stderr)
-        return 130
+    except MemoryError:
+        # What the size checks before allocating (pebl.validate) did not foresee.
+        print("pebl: error: out of memory; use smaller settings or data", file=sys.stderr)
+        return PeblError.exit_code
+    except KeyboardInterrupt as exc:  # SIGINT, and SIGTERM during training (Interrupted)
+        print(f"pebl: {exc}" if str(exc) else "pebl: interrupted", file=sys.stderr)
+        return int(getattr(exc, "exit_code", 130))
 
 
 if __name__ == "__main__":

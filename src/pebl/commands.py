@@ -37,16 +37,22 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _seed(text: str) -> int:
+    """A ``--seed``: an integer in [0, 2**32 - 1] (``pebl.validate.check_seed``)."""
+    from pebl.validate import check_seed
+
+    try:
+        return check_seed(int(text))
+    except (ValueError, PeblError):
+        raise argparse.ArgumentTypeError(
+            f"must be an integer in [0, 2**32 - 1], got {text}") from None
+
+
 def check_output_path(path: str | Path) -> None:
     """Refuse, before any work, an output path that is a directory or whose parent is a file."""
-    path = Path(path)
-    if path.is_dir():
-        raise PeblError(f"--out {path}: is a directory")
-    parent = path.parent
-    while not parent.exists():
-        parent = parent.parent
-    if not parent.is_dir():
-        raise PeblError(f"--out {path}: {parent} is not a directory")
+    from pebl.validate import check_output_path as check
+
+    check(path, "--out")
 
 
 # --------------------------------------------------------------------------- make-data
@@ -60,7 +66,7 @@ def make_data_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=_positive_int, default=None,
                    help="default: MinAtar 50 000; maze2d 1M / 2M / 4M (umaze / medium / large); "
                         "locomotion 1M")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--expert", default=BUILTIN, help="MinAtar expert file, or 'builtin'")
     p.add_argument("--policy-dir", default=None,
                    help="locomotion: the SAC run's directory with expert.pt, medium.pt and "
@@ -84,15 +90,29 @@ def make_minatar_dataset(game: str, epsilon: float, steps: int, seed: int, out: 
     return data
 
 
+def _check_data_fits(env_id: str, steps: int) -> None:
+    """Refuse, before collecting, a data set of ``steps`` transitions that memory cannot hold:
+    its observations and next observations alone take at least a byte per entry."""
+    import math
+
+    from pebl.envs import env_spaces
+    from pebl.validate import check_fits
+
+    obs_shape, _ = env_spaces(env_id)
+    check_fits(2 * steps * math.prod(obs_shape), f"a data set of {steps} steps")
+
+
 def make_data_main(args: argparse.Namespace) -> int:
     from pebl.envs.minatar import GAMES
 
     family, _, name = args.env.partition(":")
+    check_output_path(args.out)
     if family == "minatar":
         if name not in GAMES:
             raise PeblError(f"unknown MinAtar game {name!r}; choose from {', '.join(GAMES)}")
         if args.epsilon is None:
             raise PeblError("MinAtar data sets need --epsilon")
+        _check_data_fits(args.env, args.steps or 50_000)
         data = make_minatar_dataset(name, args.epsilon, args.steps or 50_000, args.seed,
                                     args.out, args.expert, not args.no_compress)
     elif family == "maze2d":
@@ -100,6 +120,7 @@ def make_data_main(args: argparse.Namespace) -> int:
         from pebl.envs.maze2d import parse_maze2d_name
 
         maze, reward_type = parse_maze2d_name(name)
+        _check_data_fits(args.env, args.steps or DEFAULT_STEPS[maze])
         data = make_maze2d_dataset(maze, args.steps or DEFAULT_STEPS[maze], args.seed, args.out,
                                    reward_type, progress=True)
     elif family == "mujoco":
@@ -107,7 +128,7 @@ def make_data_main(args: argparse.Namespace) -> int:
         from pebl.data import save_hdf5
 
         task, _ = parse_locomotion_name(name)
-        check_output_path(args.out)
+        _check_data_fits(f"mujoco:{task}", args.steps or DEFAULT_SIZE)
         policy_dir = args.policy_dir or f"results/locomotion/experts/{task}"
         data = generate_locomotion(name, args.seed, policy_dir, args.steps or DEFAULT_SIZE)
         save_hdf5(data, args.out, compression=None if args.no_compress else "gzip")
@@ -124,10 +145,23 @@ def inspect_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def inspect_main(args: argparse.Namespace) -> int:
-    from pebl.data import describe, load_dataset
+    """Print the summary of a data set that passes the data checks of ``pebl train``: its
+    validation on loading and, when it names an environment, the fit to that environment
+    (``pebl.validate.check_data_env``), else what a run without one needs."""
+    from pebl.data import describe, load_dataset, load_hdf5
+    from pebl.validate import check_data_env, check_no_env_data
 
     if str(args.path).startswith(("d4rl:", "minari:")):
-        data = load_dataset(args.path)
+        data, loaded = load_dataset(args.path), None
+    else:
+        loaded = load_hdf5(args.path, with_masks=True)
+        data = loaded[0]
+    env = data.attrs.get("env")
+    if env:
+        check_data_env(data, env)
+    else:
+        check_no_env_data(data)
+    if loaded is None:
         summary = {
             "size": len(data), "obs_shape": list(data.obs_shape),
             "obs_dtype": str(data.observations.dtype).removeprefix("torch."),
@@ -137,7 +171,7 @@ def inspect_main(args: argparse.Namespace) -> int:
             "metadata": data.attrs,
         }
     else:
-        summary = describe(args.path)
+        summary = describe(args.path, loaded)
     print(json.dumps(summary, indent=2, default=str))
     return 0
 
@@ -154,7 +188,7 @@ def train_arguments(p: argparse.ArgumentParser) -> None:
                         "simulator (no evaluation; offline metrics on held-out data instead)")
     p.add_argument("--run-dir", required=True, help="checkpoints, logs and result.json go here")
     p.add_argument("--steps", type=_positive_int, default=75_000)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--eval-episodes", type=_positive_int, default=250)
     p.add_argument("--eval-every", type=int, default=0, help="steps; 0 = final evaluation only")
     p.add_argument("--checkpoint-every", type=_positive_int, default=5_000)
@@ -242,7 +276,7 @@ def train_main(args: argparse.Namespace) -> int:
 def evaluate_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("policy", help="policy.pt (or checkpoint.pt) from a training run")
     p.add_argument("--episodes", type=_positive_int, default=250)
-    p.add_argument("--seed", type=int, default=12345)
+    p.add_argument("--seed", type=_seed, default=12345)
     p.add_argument("--step-cap", type=_positive_int, default=None,
                    help="episode step limit (default: MinAtar 10 000, maze2d D4RL's)")
     p.add_argument("--num-envs", type=_positive_int, default=16)
@@ -253,8 +287,10 @@ def evaluate_main(args: argparse.Namespace) -> int:
     from pebl.envs import make_env
     from pebl.evaluate import evaluate
     from pebl.train import load_policy
+    from pebl.validate import check_env_seeds
 
     algo, identity = load_policy(args.policy, args.device)
+    check_env_seeds(identity["env"], args.seed, args.seed + args.episodes - 1)
     result = evaluate(algo, lambda: make_env(identity["env"], args.step_cap), args.episodes,
                       args.seed, args.num_envs)
     print(json.dumps({"algo": identity["algo"], "env": identity["env"], **result.summary()}))
@@ -267,7 +303,7 @@ def ensemble_stats_arguments(p: argparse.ArgumentParser) -> None:
                    help="pebl HDF5 file, d4rl:<file.hdf5> or minari:<dataset id>")
     p.add_argument("--states", type=_positive_int, default=4096,
                    help="transitions drawn (uniformly, seeded) from the data set")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--device", default="cpu")
 
 
@@ -276,9 +312,12 @@ def ensemble_stats_main(args: argparse.Namespace) -> int:
     from pebl.diagnostics import ensemble_stats
     from pebl.envs import env_spaces
     from pebl.train import load_policy
+    from pebl.validate import check_data_env
 
     algo, identity = load_policy(args.policy, args.device)
-    data = load_dataset(args.dataset).to(args.device)
+    data = load_dataset(args.dataset)
+    check_data_env(data, identity["env"], identity["algo"])
+    data = data.to(args.device)
     _, n_actions = env_spaces(identity["env"])
     stats = ensemble_stats(algo, data, n_actions, args.states, args.seed)
     print(json.dumps({"algo": identity["algo"], "env": identity["env"],
@@ -296,7 +335,7 @@ def train_expert_arguments(p: argparse.ArgumentParser) -> None:
                         help="mujoco:<halfcheetah|hopper|walker2d>: online SAC, the expert and "
                              "medium snapshots of the locomotion data sets")
     p.add_argument("--steps", type=_positive_int, default=1_000_000)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--run-dir", required=True)
     p.add_argument("--threads", type=_positive_int, default=1)
     p.add_argument("--no-progress", action="store_true")
@@ -328,47 +367,13 @@ def train_expert_main(args: argparse.Namespace) -> int:
     from pebl.collect.dqn_expert import ExpertConfig, export_expert, train_expert
 
     if args.export_to:
+        from pebl.validate import check_output_path as check
+
+        check(args.export_to, "--export-to")
         meta = export_expert(args.run_dir, args.game, args.export_to)
         print(json.dumps({k: v for k, v in meta.items() if k != "history"}))
         return 0
     path = train_expert(ExpertConfig(game=args.game, total_steps=args.steps, seed=args.seed),
                         args.run_dir, progress=not args.no_progress)
     print(f"expert: {path}")
-    return 0
-
-
-# --------------------------------------------------------------------------- demo
-DEMO_BATCH = 64  # a quarter of the protocol's 256, so the demo fits in minutes on 2 cores
-
-
-def demo_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--run-dir", default="runs/demo")
-    p.add_argument("--steps", type=_positive_int, default=4_000)
-    p.add_argument("--episodes", type=_positive_int, default=50)
-    p.add_argument("--dataset-steps", type=_positive_int, default=20_000)
-    p.add_argument("--seed", type=int, default=0)
-
-
-def demo_main(args: argparse.Namespace) -> int:
-    """Breakout, epsilon = 0.2, transitions from the committed expert; PEBL DDQN and DDQN.
-
-    A demonstration of the whole pipeline at a scale that runs in minutes on a laptop (batch
-    64, 4 000 gradient steps), not a result: see results/minatar for the experiments.
-    """
-    from pebl.train import TrainConfig
-
-    run_dir = Path(args.run_dir)
-    dataset = run_dir / f"breakout_eps0.2_seed{args.seed}_{args.dataset_steps}.hdf5"
-    if not dataset.exists():
-        print(f"generating {dataset} ({args.dataset_steps} steps, epsilon 0.2, built-in "
-              "Breakout expert)")
-        make_minatar_dataset("breakout", 0.2, args.dataset_steps, args.seed, dataset)
-    cfg = TrainConfig(steps=args.steps, seed=args.seed, eval_episodes=args.episodes,
-                      log_every=250, checkpoint_every=1_000)
-    overrides = {"batch_size": str(DEMO_BATCH)}
-    for algo in ("pebl_ddqn", "ddqn"):
-        print(f"training {algo} for {args.steps} gradient steps (batch {DEMO_BATCH}) ...")
-        result = run_training(algo, dataset, run_dir / algo, cfg, overrides)
-        print_result(result)
-    print(f"results, logs (CSV, TensorBoard) and policies under {run_dir}/")
     return 0

@@ -46,7 +46,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from pebl.errors import PeblError
+from pebl.errors import PeblError, one_line
 from pebl.io import load_torch, save_torch
 
 POLICY_FORMAT = "pebl-policy-v2"
@@ -100,6 +100,12 @@ def policy_state(algo: Any, algo_name: str) -> dict[str, Any]:
 def load_inference_state(algo: Any, algo_name: str, state: dict[str, Any], path: Any) -> None:
     """Load :func:`inference_keys` from ``state`` (a policy file's, or a whole algorithm
     state); the rest of the algorithm keeps its initial values (it is not used to act)."""
+    from pebl.validate import check_state
+
+    try:
+        check_state(policy_state(algo, algo_name), state, "")
+    except PeblError as exc:
+        raise PeblError(f"policy {path}: weights do not match the algorithm ({exc})") from None
     try:
         for key in inference_keys(algo, algo_name):
             obj = algo.checkpointed[key]
@@ -109,8 +115,8 @@ def load_inference_state(algo: Any, algo_name: str, state: dict[str, Any], path:
             else:
                 obj.load_state_dict(state[key])
     except (KeyError, RuntimeError, ValueError, TypeError) as exc:
-        first = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else repr(exc)
-        raise PeblError(f"policy {path}: weights do not match the algorithm ({first})") from None
+        raise PeblError(f"policy {path}: weights do not match the algorithm "
+                        f"({one_line(exc, 200) or repr(exc)})") from None
     algo._data_table = None  # tables built from earlier weights (none here, but be exact)
 
 
@@ -416,16 +422,37 @@ def write_policy_file(path: str | Path, algo: Any, algo_name: str, identity: dic
 
 
 def _device(device: str | torch.device) -> torch.device:
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, TypeError):
-        raise PeblError(f"device {device!r}: not a torch device (cpu, cuda, cuda:1, ...)") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise PeblError(f"device {device} requested but CUDA is not available")
-    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
-        raise PeblError(f"device {device}: this machine has {torch.cuda.device_count()} CUDA "
-                        "device(s)")
-    return dev
+    from pebl.validate import check_device
+
+    return check_device(device)
+
+
+def _description(raw: Any, kind: str, path: Any) -> tuple[dict[str, Any], tuple[int, ...], int]:
+    """A policy file's ``policy_json``, checked: a JSON object with ``obs_shape`` (positive
+    integers), ``action`` (of the algorithm's ``kind``, its ``n`` or ``dim`` a positive
+    integer) and ``ood`` (None, or an object whose ``sigma_threshold`` is None or a number).
+    Returns it, the shape and the action size."""
+    from pebl.validate import json_object
+
+    description = json_object(raw, f"policy {path}: policy_json")
+    shape, action = description.get("obs_shape"), description.get("action")
+    size_key = "n" if kind == "discrete" else "dim"
+    size = action.get(size_key) if isinstance(action, dict) else None
+    if isinstance(action, dict) and action.get("kind") != kind:
+        size = None  # a description of the other action kind than the algorithm's
+    if (not isinstance(shape, list) or not shape
+            or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 1 for d in shape)):
+        raise PeblError(f"policy {path}: obs_shape {shape!r} is not a list of sizes >= 1")
+    if isinstance(size, bool) or not isinstance(size, int) or size < 1:
+        raise PeblError(f"policy {path}: action {action!r} states no {kind} action size "
+                        f"{size_key!r} >= 1")
+    ood = description.get("ood")
+    threshold = ood.get("sigma_threshold") if isinstance(ood, dict) else None
+    if (ood is not None and not isinstance(ood, dict)) or (
+            threshold is not None and (isinstance(threshold, bool)
+                                       or not isinstance(threshold, int | float))):
+        raise PeblError(f"policy {path}: ood {ood!r} is not a calibration")
+    return description, tuple(shape), size
 
 
 def read_algorithm(path: str | Path, device: str | torch.device = "cpu"):
@@ -436,33 +463,44 @@ def read_algorithm(path: str | Path, device: str | torch.device = "cpu"):
     calibration (``ood`` None) and takes its spaces from the environment the file names."""
     from pebl import algos
     from pebl.config import from_dict
+    from pebl.validate import check_config, check_fits, json_object, parameter_bytes
 
     dev = _device(device)
     blob = load_torch(path, "policy")
     fmt = str(blob.get("format", "")) if isinstance(blob, dict) else ""
     if fmt != POLICY_FORMAT and not fmt.startswith(LEGACY_FORMAT):
         raise PeblError(f"policy {path}: not a pebl policy or checkpoint file")
+    if "identity_json" not in blob:
+        raise PeblError(f"policy {path}: lacks identity_json")
+    identity = json_object(blob["identity_json"], f"policy {path}: identity_json")
+    name = identity.get("algo")
+    if not isinstance(name, str):
+        raise PeblError(f"policy {path}: names no algorithm (algo {name!r})")
+    cls, config_cls, kind = algos.lookup(name)
+    if not isinstance(identity.get("config"), dict):
+        raise PeblError(f"policy {path}: its config is not a JSON object")
     try:
-        identity = json.loads(blob["identity_json"])
-        name = identity["algo"]
-        cls, config_cls, kind = algos.lookup(name)
         config = from_dict(config_cls, identity["config"])
-        if "policy_json" in blob:  # policy files, and checkpoints written since they exist
-            description = json.loads(blob["policy_json"])
-            obs_shape = tuple(description["obs_shape"])
-            n_actions = int(description["action"]["n" if kind == "discrete" else "dim"])
-        else:
-            from pebl.envs import env_spaces
+    except TypeError as exc:
+        raise PeblError(f"policy {path}: malformed config ({exc})") from None
+    check_config(config, f"policy {path}: {name}")
+    if "policy_json" in blob:  # policy files, and checkpoints written since they exist
+        description, obs_shape, n_actions = _description(blob["policy_json"], kind, path)
+    else:
+        from pebl.envs import env_spaces
 
-            if not identity.get("env"):
-                raise PeblError(f"policy {path}: states neither its spaces nor an environment")
-            obs_shape, n_actions = env_spaces(identity["env"])
-            description = policy_description(
-                name, obs_shape, n_actions, kind == "discrete", "unknown",
-                name in ("pebl_ddqn", "pebl_ddqn_frozen", "pebl_ddqn_support", "pebl_sac"),
-                None)
-    except (KeyError, TypeError, ValueError) as exc:
-        raise PeblError(f"policy {path}: malformed description ({exc!r:.200})") from None
+        env = identity.get("env")
+        if not env:
+            raise PeblError(f"policy {path}: states neither its spaces nor an environment")
+        if not isinstance(env, str):
+            raise PeblError(f"policy {path}: its environment {env!r} is not an id")
+        obs_shape, n_actions = env_spaces(env)
+        description = policy_description(
+            name, obs_shape, n_actions, kind == "discrete", "unknown",
+            name in ("pebl_ddqn", "pebl_ddqn_frozen", "pebl_ddqn_support", "pebl_sac"),
+            None)
+    check_fits(parameter_bytes(config, obs_shape, n_actions, kind == "discrete"),
+               f"policy {path}'s networks", dev)
     algo = cls(obs_shape, n_actions, config, device=dev)
     load_inference_state(algo, name, blob.get("algorithm", {}), path)
     algo.train_mode(False)

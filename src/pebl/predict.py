@@ -42,13 +42,11 @@ def load_array(path: str | Path, what: str) -> np.ndarray:
 
 
 def check_output_path(path: str | Path) -> Path:
-    """An output file path that is not a directory (its parent is created on writing)."""
-    path = Path(path)
-    if path.is_dir():
-        raise PeblError(f"output {path}: is a directory; give a file name")
-    if path.parent.exists() and not path.parent.is_dir():
-        raise PeblError(f"output {path}: {path.parent} is not a directory")
-    return path
+    """An output file path that is not a directory nor below a file (its parent is created on
+    writing): ``pebl.validate.check_output_path``."""
+    from pebl.validate import check_output_path as check
+
+    return check(path)
 
 
 def predict(policy: Any, obs: np.ndarray, action: np.ndarray | None = None,

@@ -17,15 +17,26 @@ the data set (discrete: its largest action + 1, or ``attrs["n_actions"]``).
 
 Every run ends with ``policy.pt`` (``pebl.policy``): the inference state only, and the
 ensemble's out-of-distribution threshold, calibrated on the training data.
+
+Every input is checked before anything is written (``pebl.validate``: settings, data against
+the environment and its evaluation seeds, memory). A run directory has one writer at a time
+(``pebl.io.run_lock``, held for the whole run; it also clears leftovers of interrupted atomic
+writes). SIGTERM stops training as SIGINT does: an :class:`pebl.errors.Interrupted` that
+names the checkpoint a rerun resumes from.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import hashlib
 import json
 import math
+import re
+import signal
+import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -38,9 +49,17 @@ from pebl.config import to_dict
 from pebl.data import Sampler, Transitions, bootstrap_masks
 from pebl.envs import env_spaces, make_env
 from pebl.envs.scores import normalized_score
-from pebl.errors import PeblError
+from pebl.errors import Interrupted, PeblError, one_line
 from pebl.evaluate import evaluate
-from pebl.io import atomic_path, load_torch, save_torch, write_json
+from pebl.io import (
+    atomic_path,
+    load_torch_dict,
+    read_json,
+    run_lock,
+    save_torch,
+    write_json,
+    writing,
+)
 from pebl.policy import (
     inference_module,
     policy_description,
@@ -50,6 +69,16 @@ from pebl.policy import (
 )
 from pebl.provenance import command_line, machine_info, package_versions
 from pebl.speed import SpeedOptions, keep_freed_memory
+from pebl.validate import (
+    check_config,
+    check_data_env,
+    check_fits,
+    check_no_env_data,
+    check_state,
+    check_train_config,
+    json_object,
+    training_bytes,
+)
 
 CHECKPOINT_FORMAT = "pebl-checkpoint-v1"
 #: the ``env_id`` (and ``pebl train --env``) of a run without a simulator
@@ -97,25 +126,89 @@ def run_identity_config(cfg: TrainConfig) -> dict[str, Any]:
     }
 
 
-def same_identity(
-    stored: dict | None, current: dict, config_defaults: dict[str, Any] | None = None
-) -> bool:
-    """Whether a stored run identity is this run's; settings later moved out of the identity
-    (``_NOT_IN_IDENTITY``) are ignored in identities written before the move, and algorithm
-    config fields added since (absent from the stored config) count as their defaults
-    (``config_defaults``: the config class's defaults, ``to_dict``-ed)."""
+def identity_differences(
+    stored: dict | None, current: dict, config_defaults: dict[str, Any] | None = None,
+    data: Transitions | None = None,
+) -> list[str]:
+    """The entries in which a stored run identity differs from this run's (empty: the same
+    run), e.g. ``["dataset_fingerprint", "train_config.steps"]``. Settings later moved out of
+    the identity (``_NOT_IN_IDENTITY``) are ignored in identities written before the move,
+    algorithm config fields added since (absent from the stored config) count as their
+    defaults (``config_defaults``: the config class's defaults, ``to_dict``-ed), and a stored
+    fingerprint of the earlier sampled kind (:func:`legacy_fingerprint`) is compared with that
+    kind of fingerprint of ``data`` (when given)."""
     if not isinstance(stored, dict) or not isinstance(stored.get("train_config"), dict):
-        return False
+        return ["identity"]
     tc = {k: v for k, v in stored["train_config"].items() if k not in _NOT_IN_IDENTITY}
     stored = {**stored, "train_config": tc}
     if config_defaults and isinstance(stored.get("config"), dict):
         added = {k: v for k, v in config_defaults.items() if k not in stored["config"]}
         stored["config"] = {**added, **stored["config"]}
-    return stored == current
+    old = stored.get("dataset_fingerprint")
+    if data is not None and isinstance(old, str) and _LEGACY_FINGERPRINT.fullmatch(old):
+        current = {**current, "dataset_fingerprint": legacy_fingerprint(data)}
+    out = []
+    for key in sorted(set(stored) | set(current)):
+        a, b = stored.get(key), current.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += [f"{key}.{k}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+        elif a != b:
+            out.append(key)
+    return out
+
+
+def same_identity(
+    stored: dict | None, current: dict, config_defaults: dict[str, Any] | None = None,
+    data: Transitions | None = None,
+) -> bool:
+    """Whether a stored run identity is this run's (:func:`identity_differences` is empty)."""
+    return not identity_differences(stored, current, config_defaults, data)
+
+
+def _refuse_other_run(run_dir: Path, what: str, differences: list[str]) -> PeblError:
+    if differences == ["dataset_fingerprint"]:
+        return PeblError(f"{run_dir} holds {what} on another data set (its fingerprint "
+                         "differs: the data changed); use a new --run-dir")
+    shown = ", ".join(differences[:4]) + (", ..." if len(differences) > 4 else "")
+    return PeblError(f"{run_dir} holds {what} with other settings ({shown} differ); use a "
+                     "new --run-dir")
+
+
+#: the arrays of a data set in the order :func:`fingerprint` hashes them
+_FINGERPRINT_ARRAYS = ("observations", "actions", "rewards", "terminals", "timeouts",
+                       "next_observations")
+_FINGERPRINT_PREFIX = "sha256:"
+# what fingerprints looked like before they covered every byte (16 hex digits)
+_LEGACY_FINGERPRINT = re.compile(r"[0-9a-f]{16}")
 
 
 def fingerprint(data: Transitions) -> str:
-    """A cheap content hash of a data set (size, shapes and a strided sample of its arrays)."""
+    """The content hash that identifies a data set in a run's identity: ``sha256:`` and the
+    first 32 hex digits of a SHA-256 over, in a fixed order, each array's name, dtype, shape
+    and raw bytes (the six transition arrays, then ``infos`` by name) and then the metadata
+    as canonical JSON. So every byte counts: a data set changed anywhere is another data set.
+
+    Speed (every :func:`train` call hashes its data once): 0.36-0.38 s for 4M maze2d-sized
+    transitions (float32 observations [4], actions [2] and the three 2-wide infos of pebl's
+    maze2d files: 280 MB) on this project's 2-core CPU with two trainings running beside it,
+    about 0.75 GB/s.
+    """
+    h = hashlib.sha256()
+    arrays = [(k, getattr(data, k)) for k in _FINGERPRINT_ARRAYS]
+    arrays += [(f"infos/{k}", data.infos[k]) for k in sorted(data.infos)]
+    for name, t in arrays:
+        t = t.detach().cpu().contiguous()
+        h.update(f"{name} {t.dtype} {tuple(t.shape)}\n".encode())
+        h.update(t.numpy())  # bool, integer and float arrays all expose their buffer
+    h.update(json.dumps(data.attrs, sort_keys=True, allow_nan=False).encode())
+    return _FINGERPRINT_PREFIX + h.hexdigest()[:32]
+
+
+def legacy_fingerprint(data: Transitions) -> str:
+    """The fingerprint of identities written before :func:`fingerprint` covered every byte:
+    size, shapes and a strided sample of 4096 rows of five arrays. Runs stored with it still
+    resume and match (compared with this one), so for them a change outside the sampled rows
+    goes unnoticed; every run started since is guarded by :func:`fingerprint`."""
     h = hashlib.sha256()
     n = len(data)
     idx = torch.linspace(0, n - 1, steps=min(n, 4096)).long()
@@ -133,44 +226,11 @@ def _eval_seed(seed: int, step: int) -> int:
     return 1_000_000 * (seed + 1) + step
 
 
-def _check_compatible(algo_name: str, data: Transitions, env_id: str,
-                      obs_shape: tuple[int, ...], n_actions: int) -> None:
-    """One-line errors for an algorithm, data set and environment that do not fit together."""
-    if tuple(data.obs_shape) != tuple(obs_shape):
-        raise PeblError(f"data set observations have shape {tuple(data.obs_shape)}, env "
-                        f"{env_id} has {tuple(obs_shape)}")
-    _check_kind(algo_name, data)
-    if data.is_discrete:
-        low, high = int(data.actions.min()), int(data.actions.max())
-        if low < 0 or high >= n_actions:
-            raise PeblError(f"data set actions span {low}..{high}; env {env_id} has "
-                            f"{n_actions} actions")
-    elif data.actions.shape[1] != n_actions:
-        raise PeblError(f"data set actions have dimension {data.actions.shape[1]}; env "
-                        f"{env_id} has {n_actions}")
-
-
-def _check_kind(algo_name: str, data: Transitions) -> None:
-    _, _, kind = algos.lookup(algo_name)
-    if (kind == "discrete") != data.is_discrete:
-        have = "discrete" if data.is_discrete else "continuous"
-        raise PeblError(f"{algo_name} is for {kind} actions but the data set's are {have}")
-
-
 def data_spaces(data: Transitions) -> tuple[tuple[int, ...], int]:
-    """Observation shape and action size of a data set, for a run without an environment:
-    discrete, ``attrs["n_actions"]`` when given (it must cover the data) or the largest
-    action + 1; continuous, the action dimension (actions in [-1, 1])."""
-    if not data.is_discrete:
-        return tuple(data.obs_shape), int(data.actions.shape[1])
-    needed = int(data.actions.max()) + 1 if len(data) else 1
-    stated = data.attrs.get("n_actions")
-    if stated is None:
-        return tuple(data.obs_shape), needed
-    if not isinstance(stated, int) or stated < needed:
-        raise PeblError(f"data set metadata n_actions={stated!r} does not cover its actions "
-                        f"(0..{needed - 1})")
-    return tuple(data.obs_shape), stated
+    """Observation shape and action size of a data set, for a run without an environment
+    (``pebl.validate.check_no_env_data``): discrete, ``attrs["n_actions"]`` when given or the
+    largest action + 1; continuous, the action dimension (actions in [-1, 1])."""
+    return check_no_env_data(data)
 
 
 def _finite(metrics: dict[str, float]) -> str | None:
@@ -203,7 +263,7 @@ class _CsvLog:
         new = self.fields is None
         if new:
             self.fields = list(row.keys())
-        with self.path.open("a", newline="") as f:
+        with writing(self.path), self.path.open("a", newline="") as f:
             w = csv.DictWriter(f, fieldnames=self.fields, extrasaction="ignore")
             if new:
                 w.writeheader()
@@ -222,21 +282,131 @@ def train(
     """Train ``algo_name`` offline on ``data``; evaluate on ``env_id``; return the result dict.
 
     ``env_id`` None (or ``"none"``): no evaluation; offline metrics on held-out data instead
-    (module docstring). Rerunning with the same arguments resumes from
-    ``run_dir/checkpoint.pt``; a finished run returns its stored ``result.json``.
+    (module docstring). Every input is checked first (one PeblError line, nothing written);
+    then ``run_dir`` is locked for the whole run (a second writer is refused). Rerunning with
+    the same arguments resumes from ``run_dir/checkpoint.pt``; a finished run returns its
+    stored ``result.json``. SIGINT and SIGTERM raise :class:`pebl.errors.Interrupted`.
     """
     if env_id in (None, "", NO_ENV):
         env_id = None
-    if not 0.0 <= cfg.holdout_fraction < 1.0:
-        raise PeblError(f"holdout_fraction must be in [0, 1), got {cfg.holdout_fraction}")
-    if cfg.checkpoint_every % cfg.log_every:
-        raise PeblError("checkpoint_every must be a multiple of log_every")
-    if cfg.eval_every and cfg.eval_every % cfg.log_every:
-        raise PeblError("eval_every must be a multiple of log_every")
+    check_train_config(cfg)
+    check_config(algo_config, algo_name)
+    if env_id is None:
+        obs_shape, n_actions = check_no_env_data(data, algo_name)
+    else:
+        obs_shape, n_actions = check_data_env(data, env_id, algo_name, _eval_seed_range(cfg))
+    check_fits(training_bytes(algo_config, obs_shape, n_actions, len(data), data.is_discrete),
+               f"training {algo_name} with these settings", cfg.device)
+    speed = SpeedOptions(cfg.compile, cfg.precision)
+    keep_freed_memory()
+    if speed.compile:
+        torch.compiler.reset()  # earlier runs' compiled code (an experiment runs many in turn)
+    # Built before the run directory is touched, so that an algorithm's own checks of its
+    # settings leave nothing behind; seeded first, so the initial weights are the seed's.
+    torch.manual_seed(cfg.seed)
+    algo = algos.build(algo_name, obs_shape, n_actions, algo_config, device=cfg.device)
+    algo.set_speed(speed)
     run_dir = Path(run_dir)
+    saved: dict[str, int] = {}  # _train records there the step of the checkpoint on disk
+    with run_lock(run_dir), _sigterm_as_interrupt():
+        try:
+            return _train(algo_name, algo_config, algo, data, env_id, run_dir, cfg,
+                          dataset_info, obs_shape, n_actions, saved)
+        except KeyboardInterrupt as exc:
+            signum = getattr(exc, "signum", signal.SIGINT)
+            if "step" in saved:
+                then = (f"rerun the same command to resume from step {saved['step']} "
+                        f"({run_dir / 'checkpoint.pt'})")
+            elif (run_dir / "result.json").exists():  # stopped re-evaluating a finished run
+                then = "the finished run's result is kept"
+            else:
+                then = "no checkpoint yet: rerun the same command to start again"
+            raise Interrupted(f"interrupted by {signal.Signals(signum).name}; {then}",
+                              signum) from None
+
+
+def _eval_seed_range(cfg: TrainConfig) -> tuple[int, int]:
+    """The lowest and highest reset seed a run's evaluations use (:func:`_eval_seed`)."""
+    high = _eval_seed(cfg.seed, 0) + cfg.eval_episodes - 1
+    if cfg.eval_every:
+        high = max(high, _eval_seed(cfg.seed, cfg.steps) + cfg.eval_episodes_during - 1)
+    return _eval_seed(cfg.seed, 0), high
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """While the block runs, SIGTERM raises :class:`Interrupted` as SIGINT raises
+    KeyboardInterrupt, so both stop a run the same way. Only in the main thread: Python runs
+    signal handlers there, and no other thread may set one."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: Any) -> None:
+        raise Interrupted(f"interrupted by {signal.Signals(signum).name}", signum)
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
+
+
+#: what a training checkpoint must hold besides its format (``policy_json`` came later)
+_CHECKPOINT_KEYS = ("identity_json", "step", "algorithm", "sampler", "torch_rng",
+                    "history_json", "wall_time_s")
+
+
+def _read_checkpoint(path: Path, run_dir: Path, identity: dict[str, Any],
+                     config_defaults: dict[str, Any], data: Transitions,
+                     steps: int) -> dict[str, Any]:
+    """This run's training checkpoint at ``path``, its fields checked (format, identity, a
+    step in 0..``steps``, a JSON list of history, a finite wall time >= 0, a torch RNG state);
+    the algorithm and sampler states are checked where they are loaded."""
+    ck = load_torch_dict(path, "checkpoint")
+    if ck.get("format") != CHECKPOINT_FORMAT:
+        raise PeblError(f"checkpoint {path}: not a pebl training checkpoint")
+    missing = [k for k in _CHECKPOINT_KEYS if k not in ck]
+    if missing:
+        raise PeblError(f"checkpoint {path}: lacks {', '.join(missing)}")
+    stored = json_object(ck["identity_json"], f"checkpoint {path}: identity_json")
+    differences = identity_differences(stored, identity, config_defaults, data)
+    if differences:
+        raise _refuse_other_run(run_dir, "a run", differences)
+    step, wall, rng = ck["step"], ck["wall_time_s"], ck["torch_rng"]
+    if isinstance(step, bool) or not isinstance(step, int) or not 0 <= step <= steps:
+        raise PeblError(f"checkpoint {path}: step {step!r} is not in 0..{steps}")
+    if isinstance(wall, bool) or not isinstance(wall, int | float) or not 0 <= wall < math.inf:
+        raise PeblError(f"checkpoint {path}: wall_time_s {wall!r} is not a time")
+    if not isinstance(rng, torch.Tensor) or rng.dtype != torch.uint8 or rng.dim() != 1:
+        raise PeblError(f"checkpoint {path}: torch_rng is not a random generator state")
+    try:
+        history = json.loads(ck["history_json"])
+    except (TypeError, json.JSONDecodeError):
+        history = None
+    if not isinstance(history, list) or not all(isinstance(h, dict) for h in history):
+        raise PeblError(f"checkpoint {path}: history_json is not a JSON list of objects")
+    return {**ck, "history": history}
+
+
+def _read_result(path: Path) -> dict[str, Any]:
+    stored = read_json(path, "result file")
+    if not isinstance(stored, dict):
+        raise PeblError(f"result file {path}: a JSON {type(stored).__name__}, not a pebl "
+                        "result; move it away to train again")
+    return stored
+
+
+def _train(algo_name: str, algo_config: Any, algo: Any, data: Transitions, env_id: str | None,
+           run_dir: Path, cfg: TrainConfig, dataset_info: dict[str, Any] | None,
+           obs_shape: tuple[int, ...], n_actions: int, saved: dict[str, int]) -> dict[str, Any]:
+    """:func:`train` after its checks, with ``algo`` built (initial weights) and the run
+    directory locked; ``saved["step"]`` follows the step of the checkpoint on disk (for the
+    message of an interrupt)."""
     result_path = run_dir / "result.json"
     ckpt_path = run_dir / "checkpoint.pt"
     config_defaults = to_dict(type(algo_config)())
+    full_data = data  # identities (and older fingerprints) are of the whole data set
     identity = {
         "algo": algo_name,
         "config": to_dict(algo_config),
@@ -245,36 +415,24 @@ def train(
         "env": env_id,
     }
     if result_path.exists():
-        stored = json.loads(result_path.read_text())
-        if same_identity(stored.get("identity"), identity, config_defaults):
-            if env_id is not None and stored.get("episodes") != cfg.eval_episodes:
-                stored = _reevaluate(stored, run_dir / "policy.pt", cfg)
-                write_json(result_path, stored)
-            return stored
-        raise PeblError(f"{run_dir} holds a finished run with other settings; use a new --run-dir")
+        stored = _read_result(result_path)
+        differences = identity_differences(stored.get("identity"), identity, config_defaults,
+                                           full_data)
+        if differences:
+            raise _refuse_other_run(run_dir, "a finished run", differences)
+        if env_id is not None and stored.get("episodes") != cfg.eval_episodes:
+            stored = _reevaluate(stored, run_dir / "policy.pt", cfg, env_id)
+            write_json(result_path, stored)
+        return stored
 
     held, initial_obs, held_out, full_size = None, None, False, len(data)
     if env_id is None:
-        _check_kind(algo_name, data)
-        obs_shape, n_actions = data_spaces(data)
         train_rows, held_rows = offline.holdout_split(len(data), cfg.holdout_fraction, cfg.seed)
         starts = offline.thin(offline.episode_starts(data), offline.INITIAL_STATES_CAP)
         initial_obs = data.observations[starts]
         if len(held_rows):
             held, data = data.subset(held_rows), data.subset(train_rows)
-    else:
-        obs_shape, n_actions = env_spaces(env_id)
-        _check_compatible(algo_name, data, env_id, obs_shape, n_actions)
     device = cfg.device
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise PeblError("device cuda requested but CUDA is not available")
-    speed = SpeedOptions(cfg.compile, cfg.precision)
-    keep_freed_memory()
-    if speed.compile:
-        torch.compiler.reset()  # earlier runs' compiled code (an experiment runs many in turn)
-    torch.manual_seed(cfg.seed)
-    algo = algos.build(algo_name, obs_shape, n_actions, algo_config, device=device)
-    algo.set_speed(speed)
     data = data.to(device)
     if env_id is None:
         # No rows held out (holdout_fraction 0): the TD error is measured on a fixed sample of
@@ -290,25 +448,22 @@ def train(
 
     step, history, wall_before = 0, [], 0.0
     if ckpt_path.exists():
-        ck = load_torch(ckpt_path)
-        if ck.get("format") != CHECKPOINT_FORMAT:
-            raise PeblError(f"checkpoint {ckpt_path}: not a pebl training checkpoint")
-        if not same_identity(json.loads(ck["identity_json"]), identity, config_defaults):
-            raise PeblError(f"{run_dir} holds a run with other settings; use a new --run-dir")
+        ck = _read_checkpoint(ckpt_path, run_dir, identity, config_defaults, full_data,
+                              cfg.steps)
         try:
+            check_state(algo.state_dict(), ck["algorithm"], "algorithm")
             algo.load_state_dict(ck["algorithm"])
             sampler.load_state_dict(ck["sampler"])
-        except (KeyError, RuntimeError, ValueError) as exc:
-            raise PeblError(
-                f"checkpoint {ckpt_path}: does not match the algorithm ({exc})"
-            ) from None
-        torch.set_rng_state(ck["torch_rng"])
-        step = int(ck["step"])
-        history = json.loads(ck["history_json"])
-        wall_before = float(ck["wall_time_s"])
+            torch.set_rng_state(ck["torch_rng"])
+        except PeblError as exc:
+            raise PeblError(f"checkpoint {ckpt_path}: does not match this run ({exc})") from None
+        except (KeyError, RuntimeError, ValueError, TypeError) as exc:
+            raise PeblError(f"checkpoint {ckpt_path}: does not match the algorithm "
+                            f"({one_line(exc, 200)})") from None
+        step, history, wall_before = ck["step"], ck["history"], float(ck["wall_time_s"])
+        saved["step"] = step
     algo.attach_data(sampler.data)
 
-    run_dir.mkdir(parents=True, exist_ok=True)
     csv_log = _CsvLog(run_dir / "metrics.csv", step)
     writer = None
     if cfg.tensorboard:
@@ -341,6 +496,7 @@ def train(
             "history_json": json.dumps(history),
             "wall_time_s": wall_before + (time.time() - t0),
         })
+        saved["step"] = step
 
     t0 = time.time()
     sums: dict[str, torch.Tensor] = {}
@@ -486,21 +642,25 @@ def _final_fields(env_id: str, summary: dict) -> dict[str, Any]:
     }
 
 
-def _reevaluate(stored: dict, policy_path: Path, cfg: TrainConfig) -> dict:
+def _reevaluate(stored: dict, policy_path: Path, cfg: TrainConfig, env_id: str) -> dict:
     """A finished run's final evaluation over ``cfg.eval_episodes`` episodes instead of the
-    stored count: the saved final policy, on the same evaluation seeds; training is untouched."""
+    stored count: the saved final policy, on the same evaluation seeds; training is untouched.
+    (``stored``'s identity is this run's, so its env and seed are ``env_id`` and ``cfg``'s.)"""
     if not policy_path.is_file():
         raise PeblError(f"{policy_path}: missing, so the finished run cannot be re-evaluated "
                         f"over {cfg.eval_episodes} episodes")
     algo, _ = load_policy(policy_path, cfg.device)
     t0 = time.time()
-    summary = _final_evaluation(algo, stored["env"], stored["seed"], cfg)
-    curve = [c for c in stored.get("learning_curve", []) if not c.get("final")]
+    summary = _final_evaluation(algo, env_id, cfg.seed, cfg)
+    curve = [c for c in stored.get("learning_curve") or [] if isinstance(c, dict)
+             and not c.get("final")]
+    step = stored.get("gradient_steps", cfg.steps)
     return {
         **stored,
-        **_final_fields(stored["env"], summary),
-        "learning_curve": [*curve, {"step": stored["gradient_steps"], **summary, "final": True}],
-        "train_config": {**stored.get("train_config", {}), "eval_episodes": cfg.eval_episodes},
+        **_final_fields(env_id, summary),
+        "learning_curve": [*curve, {"step": step, **summary, "final": True}],
+        "train_config": {**(stored.get("train_config") or {}),
+                         "eval_episodes": cfg.eval_episodes},
         "final_evaluation": {
             "episodes": cfg.eval_episodes,
             "replaces_episodes": stored.get("episodes"),
@@ -520,12 +680,24 @@ def load_policy(path: str | Path, device: str = "cpu", need_env: bool = True):
 
     ``need_env``: the caller uses ``identity["env"]`` (evaluate, ensemble-stats,
     uncertainty-map), so a policy trained without an environment is refused in one line."""
-    algo, identity, _ = read_algorithm(path, device)
-    if need_env and not identity.get("env"):
-        raise PeblError(f"policy {path}: trained without an environment, so there is none to "
-                        "run it in; pebl predict (or pebl.load_policy) gives its actions, "
-                        "values and uncertainty")
+    algo, identity, description = read_algorithm(path, device)
+    if need_env:
+        env = identity.get("env")
+        if not env:
+            raise PeblError(f"policy {path}: trained without an environment, so there is none "
+                            "to run it in; pebl predict (or pebl.load_policy) gives its "
+                            "actions, values and uncertainty")
+        if not isinstance(env, str):
+            raise PeblError(f"policy {path}: its environment {env!r} is not an id")
+        obs_shape, n_actions = env_spaces(env)
+        action = description["action"]
+        size = action.get("n", action.get("dim"))
+        if tuple(description["obs_shape"]) != obs_shape or size != n_actions:
+            raise PeblError(f"policy {path}: observations {description['obs_shape']} and "
+                            f"{size} actions do not fit env {env} ({list(obs_shape)}, "
+                            f"{n_actions})")
     return algo, identity
 
 
-__all__ = ["TrainConfig", "train", "load_policy", "fingerprint"]
+__all__ = ["TrainConfig", "train", "load_policy", "fingerprint", "legacy_fingerprint",
+           "same_identity", "identity_differences"]

@@ -7,6 +7,8 @@ Layout (all at the file root): ``observations``, ``actions``, ``rewards``, ``ter
 
 Loading reads plain HDF5 datasets only (no pickle, nothing is executed) and validates
 everything; each problem raises :class:`PeblError` with one line naming the file and the key.
+Sizes come from the headers first: a file declaring more data than memory can hold, or no
+transition at all, is refused before its arrays are read.
 """
 
 from __future__ import annotations
@@ -21,17 +23,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from pebl.data.transitions import REQUIRED_KEYS, Transitions, _convert_flags
-from pebl.errors import PeblError
+from pebl.data.transitions import REQUIRED_KEYS, Transitions, _convert_flags, require_rows
+from pebl.errors import PeblError, one_line
 from pebl.io import atomic_path
 
 METADATA_ATTR = "pebl_metadata"
 FORMAT_ATTR = "pebl_format"
 FORMAT_VERSION = 1
-
-
-def _one_line(text: str, limit: int = 300) -> str:
-    return " ".join(str(text).split())[:limit]
 
 
 def _numpy(t: Tensor) -> np.ndarray:
@@ -124,29 +122,40 @@ def _load(f: h5py.File) -> tuple[Transitions, Tensor | None]:
     }
     # Open every required key first, so a missing key is reported before any data is read.
     dsets = {k: _dataset(f, k, hints.get(k, "")) for k in REQUIRED_KEYS}
-    arrays = {k: _read(k, d, n) for k, d in dsets.items()}
-
-    infos: dict[str, np.ndarray] = {}
+    info_dsets: dict[str, h5py.Dataset] = {}
     if "infos" in f:
         group = f["infos"]
         if not isinstance(group, h5py.Group):
             raise PeblError("infos: expected a group of datasets")
-        names: list[str] = []
-        group.visititems(
-            lambda name, obj: names.append(name) if isinstance(obj, h5py.Dataset) else None
-        )
-        for name in names:
-            infos[name] = _read(f"infos/{name}", group[name], n)
+
+        def visit(name: str, obj: Any) -> None:  # returning anything else stops visititems
+            if isinstance(obj, h5py.Dataset):
+                info_dsets[name] = obj
+
+        group.visititems(visit)
+    mask_dset = _dataset(f, "masks") if "masks" in f else None
+    check_header_size([*dsets.values(), *info_dsets.values(), mask_dset])
+    arrays = {k: _read(k, d, n) for k, d in dsets.items()}
+    infos = {name: _read(f"infos/{name}", d, n) for name, d in info_dsets.items()}
 
     masks = None
-    if "masks" in f:
-        m = _read("masks", _dataset(f, "masks"), n)
+    if mask_dset is not None:
+        m = _read("masks", mask_dset, n)
         if m.ndim != 2:
             raise PeblError(f"masks: shape {m.shape}; expected [N, heads]")
         masks = _convert_flags("masks", m, ndim=None)
 
     data = Transitions.from_numpy(**arrays, infos=infos, attrs=_metadata(f))
-    return data, masks
+    return require_rows(data), masks
+
+
+def check_header_size(dsets: list[h5py.Dataset | None]) -> None:
+    """Refuse, from the headers alone, datasets whose contents exceed the memory available:
+    reading them would fail, or take the machine's memory, only after a long read."""
+    from pebl.validate import check_fits
+
+    nbytes = sum(int(d.size) * d.dtype.itemsize for d in dsets if d is not None)
+    check_fits(nbytes, "reading its arrays")
 
 
 @overload
@@ -182,17 +191,17 @@ def read_hdf5(path: str | os.PathLike, reader: Any) -> Any:
         with h5py.File(path, "r") as f:
             return reader(f)
     except PeblError as exc:
-        raise PeblError(f"data set {path}: {_one_line(str(exc))}") from None
+        raise PeblError(f"data set {path}: {one_line(str(exc))}") from None
     except OSError as exc:
         # h5py raises OSError for files that are not HDF5, truncated, or corrupt.
         raise PeblError(
             f"data set {path}: not a readable HDF5 file (truncated or corrupt?): "
-            f"{_one_line(str(exc), 200)}"
+            f"{one_line(str(exc), 200)}"
         ) from None
     except (KeyError, ValueError, RuntimeError, TypeError) as exc:
         # Damaged internals surface as assorted h5py errors; the user needs the file name.
         raise PeblError(
-            f"data set {path}: cannot be read ({type(exc).__name__}: {_one_line(str(exc), 200)})"
+            f"data set {path}: cannot be read ({type(exc).__name__}: {one_line(str(exc), 200)})"
         ) from None
 
 
@@ -209,13 +218,16 @@ def _stats(x: Tensor) -> dict[str, float]:
     }
 
 
-def describe(path: str | os.PathLike) -> dict[str, Any]:
-    """A JSON-able summary of a data file (for ``pebl data inspect``).
+def describe(
+    path: str | os.PathLike, loaded: tuple[Transitions, Tensor | None] | None = None
+) -> dict[str, Any]:
+    """A JSON-able summary of a data file (for ``pebl inspect``); ``loaded``: the file's
+    ``load_hdf5(path, with_masks=True)`` when the caller has read it already.
 
     Episodes end at a terminal or a timeout; ``episodes`` counts complete ones and
     ``trailing_steps`` the steps after the last end (an unfinished episode).
     """
-    data, masks = load_hdf5(path, with_masks=True)
+    data, masks = loaded if loaded is not None else load_hdf5(path, with_masks=True)
     n = len(data)
     out: dict[str, Any] = {
         "path": str(path),

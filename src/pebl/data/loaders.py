@@ -31,8 +31,8 @@ from typing import Any
 import h5py
 import numpy as np
 
-from pebl.data.hdf5 import _dataset, _read, read_hdf5
-from pebl.data.transitions import Transitions
+from pebl.data.hdf5 import _dataset, _read, check_header_size, read_hdf5
+from pebl.data.transitions import Transitions, require_rows
 from pebl.errors import PeblError
 
 D4RL_KEYS = ("observations", "actions", "rewards", "terminals")
@@ -47,11 +47,24 @@ def _flags(key: str, x: np.ndarray) -> np.ndarray:
 
 def _d4rl_reader(max_episode_steps: int | None):
     def read(f: h5py.File) -> Transitions:
-        n = _dataset(f, "observations").shape[0]
-        raw = {k: _read(k, _dataset(f, k), n) for k in D4RL_KEYS}
+        dsets = {k: _dataset(f, k) for k in D4RL_KEYS}
+        for k in ("timeouts", "next_observations"):
+            if k in f:
+                dsets[k] = _dataset(f, k)
+        if dsets["observations"].ndim == 0:
+            raise PeblError("observations: a scalar; expected [N, *obs_shape]")
+        n = dsets["observations"].shape[0]
+        info_dsets = {}
+        if "infos" in f and isinstance(f["infos"], h5py.Group):
+            info_dsets = {name: d for name, d in f["infos"].items()
+                          if isinstance(d, h5py.Dataset) and d.shape[:1] == (n,)}
+        check_header_size([*dsets.values(), *info_dsets.values()])
+        if n == 0:
+            raise PeblError("no transitions (an empty data set)")
+        raw = {k: _read(k, dsets[k], n) for k in D4RL_KEYS}
         terminals = _flags("terminals", raw["terminals"].reshape(n))
-        if "timeouts" in f:
-            timeouts = _flags("timeouts", _read("timeouts", _dataset(f, "timeouts"), n).reshape(n))
+        if "timeouts" in dsets:
+            timeouts = _flags("timeouts", _read("timeouts", dsets["timeouts"], n).reshape(n))
         elif max_episode_steps:
             # D4RL's qlearning_dataset fallback, counted exactly as it does: a row is a final
             # step when its counter reaches max_episode_steps - 1 (the counter restarts at 0
@@ -69,24 +82,20 @@ def _d4rl_reader(max_episode_steps: int | None):
             raise PeblError("missing key 'timeouts' (pass max_episode_steps, as D4RL does)")
         obs = raw["observations"]
         keep = ~timeouts
-        if "next_observations" in f:
-            next_obs = _read("next_observations", _dataset(f, "next_observations"), n)
+        if "next_observations" in dsets:
+            next_obs = _read("next_observations", dsets["next_observations"], n)
         else:
             next_obs = np.concatenate([obs[1:], obs[-1:]])
             keep[-1] = False  # the last row has no successor
-        infos = {}
-        if "infos" in f and isinstance(f["infos"], h5py.Group):
-            for name, dset in f["infos"].items():
-                if isinstance(dset, h5py.Dataset) and dset.shape[:1] == (n,):
-                    infos[name] = _read(f"infos/{name}", dset, n)[keep]
+        infos = {name: _read(f"infos/{name}", d, n)[keep] for name, d in info_dsets.items()}
         actions = raw["actions"]
         attrs: dict[str, Any] = {"source": "d4rl", "loader": "qlearning_dataset convention"}
-        return Transitions.from_numpy(
+        return require_rows(Transitions.from_numpy(
             observations=obs[keep], actions=actions[keep],
             rewards=raw["rewards"].reshape(n)[keep].astype(np.float32),
             terminals=terminals[keep], timeouts=np.zeros(int(keep.sum()), dtype=bool),
             next_observations=next_obs[keep], infos=infos, attrs=attrs,
-        )
+        ))
 
     return read
 
@@ -106,17 +115,49 @@ def minari_root() -> Path:
     return Path(os.environ.get("MINARI_DATASETS_PATH", Path.home() / ".minari" / "datasets"))
 
 
-def _episode_obs(group: h5py.Group | h5py.Dataset, key: str, with_goal: bool) -> np.ndarray:
-    if isinstance(group, h5py.Dataset):
-        return group[()]
-    if "observation" not in group:
-        raise PeblError(f"{key}: a dictionary observation without an 'observation' entry")
-    parts = [group["observation"][()]]
-    if with_goal:
-        if "desired_goal" not in group:
-            raise PeblError(f"{key}: with_goal needs a 'desired_goal' entry")
-        parts.append(group["desired_goal"][()])
-    return np.concatenate(parts, axis=-1)
+_MINARI_FIELDS = ("observations", "actions", "rewards", "terminations", "truncations")
+
+
+def _episode_fields(f: h5py.File, name: str,
+                    with_goal: bool) -> tuple[list[h5py.Dataset], dict[str, h5py.Dataset], int]:
+    """The datasets of episode ``name`` from their headers alone: its observation parts (one
+    dataset, or a dictionary observation's ``observation`` and, with ``with_goal``,
+    ``desired_goal``), its per-step fields, and its step count T. Each must be a numeric
+    dataset of at least one dimension, observations with T + 1 rows and the rest with T."""
+    ep = f[name]
+    if not isinstance(ep, h5py.Group):
+        raise PeblError(f"{name}: is a {type(ep).__name__}, expected an episode group")
+    for key in _MINARI_FIELDS:
+        if key not in ep:
+            raise PeblError(f"{name}: missing key {key!r}")
+    obs = ep["observations"]
+    if isinstance(obs, h5py.Group):
+        keys = ["observation", *(["desired_goal"] if with_goal else [])]
+        if "observation" not in obs:
+            raise PeblError(f"{name}/observations: a dictionary observation without an "
+                            "'observation' entry")
+        if with_goal and "desired_goal" not in obs:
+            raise PeblError(f"{name}/observations: with_goal needs a 'desired_goal' entry")
+        parts = [(f"{name}/observations/{k}", obs[k]) for k in keys]
+    else:
+        parts = [(f"{name}/observations", obs)]
+    fields = {key: ep[key] for key in _MINARI_FIELDS[1:]}
+    for where, d in [*parts, *((f"{name}/{k}", d) for k, d in fields.items())]:
+        if not isinstance(d, h5py.Dataset):
+            raise PeblError(f"{where}: is a {type(d).__name__}, expected a dataset")
+        if d.dtype.kind not in "biuf":
+            raise PeblError(f"{where}: non-numeric data (dtype {d.dtype}); expected numbers")
+        if d.ndim == 0:
+            raise PeblError(f"{where}: a scalar; expected one row per step")
+    t = fields["actions"].shape[0]
+    for where, d in parts:
+        if d.shape[0] != t + 1:
+            raise PeblError(f"{where} has {d.shape[0]} rows; expected {t + 1} (one more than "
+                            "actions)")
+    for key, d in fields.items():
+        if d.shape[0] != t:
+            raise PeblError(f"{name}/{key} has {d.shape[0]} rows; expected {t}")
+    return [d for _, d in parts], fields, t
 
 
 def _minari_reader(with_goal: bool):
@@ -125,33 +166,30 @@ def _minari_reader(with_goal: bool):
                        key=lambda k: int(k.split("_")[1]))
         if not names:
             raise PeblError("no 'episode_<k>' groups: not a Minari data file")
+        # Every episode's structure and size from the headers first: nothing is read from a
+        # malformed file or one that does not fit in memory.
+        episodes = [(name, *_episode_fields(f, name, with_goal)) for name in names]
+        check_header_size([d for _, obs, fields, _ in episodes
+                           for d in [*obs, *fields.values()]])
         parts: dict[str, list[np.ndarray]] = {k: [] for k in (
             "observations", "next_observations", "actions", "rewards", "terminals", "timeouts")}
-        for name in names:
-            ep = f[name]
-            for key in ("observations", "actions", "rewards", "terminations", "truncations"):
-                if key not in ep:
-                    raise PeblError(f"{name}: missing key {key!r}")
-            obs = _episode_obs(ep["observations"], f"{name}/observations", with_goal)
-            t = ep["actions"].shape[0]
-            if obs.shape[0] != t + 1:
-                raise PeblError(f"{name}/observations has {obs.shape[0]} rows; expected "
-                                f"{t + 1} (one more than actions)")
-            for key in ("rewards", "terminations", "truncations"):
-                if ep[key].shape[0] != t:
-                    raise PeblError(f"{name}/{key} has {ep[key].shape[0]} rows; expected {t}")
+        for name, obs_parts, fields, _ in episodes:
+            obs = np.concatenate([d[()] for d in obs_parts], axis=-1)
             parts["observations"].append(obs[:-1])
             parts["next_observations"].append(obs[1:])
-            parts["actions"].append(_read(f"{name}/actions", ep["actions"], t))
-            parts["rewards"].append(_read(f"{name}/rewards", ep["rewards"], t))
-            parts["terminals"].append(_flags(f"{name}/terminations", ep["terminations"][()]))
-            parts["timeouts"].append(_flags(f"{name}/truncations", ep["truncations"][()]))
+            parts["actions"].append(fields["actions"][()])
+            parts["rewards"].append(fields["rewards"][()])
+            parts["terminals"].append(_flags(f"{name}/terminations", fields["terminations"][()]))
+            parts["timeouts"].append(_flags(f"{name}/truncations", fields["truncations"][()]))
         arrays = {k: np.concatenate(v) for k, v in parts.items()}
         arrays["rewards"] = arrays["rewards"].astype(np.float32)
         attrs: dict[str, Any] = {"source": "minari", "episodes": len(names)}
         for key in ("dataset_id", "total_steps", "total_episodes"):
             if key in f.attrs:
                 value = f.attrs[key]
+                if isinstance(value, np.ndarray) and value.size != 1:
+                    raise PeblError(f"attribute {key!r}: an array of shape {value.shape}; "
+                                    "expected one value")
                 attrs[key] = value.item() if hasattr(value, "item") else str(value)
         gym_id = _minari_env_spec_id(f.attrs, Path(f.filename).parent / "metadata.json")
         if gym_id is not None:
@@ -159,7 +197,8 @@ def _minari_reader(with_goal: bool):
             env = pebl_env_for_gym_id(gym_id)
             if env is not None:
                 attrs["env"] = env
-        return Transitions.from_numpy(**arrays, attrs=json.loads(json.dumps(attrs, default=str)))
+        return require_rows(Transitions.from_numpy(
+            **arrays, attrs=json.loads(json.dumps(attrs, default=str))))
 
     return read
 
@@ -215,10 +254,11 @@ def _minari_env_spec_id(f_attrs: Any, metadata_path: Path) -> str | None:
         raw = raw.decode("utf-8", errors="replace")
     try:
         spec = json.loads(raw) if isinstance(raw, str) else raw
-        gym_id = spec["id"]
-    except (json.JSONDecodeError, TypeError, KeyError):
-        raise PeblError(f"{where}: not a Gymnasium EnvSpec (JSON with an 'id')") from None
-    return str(gym_id) if gym_id else None
+    except json.JSONDecodeError:
+        spec = None
+    if not isinstance(spec, dict) or "id" not in spec or not isinstance(spec["id"], str | None):
+        raise PeblError(f"{where}: not a Gymnasium EnvSpec (JSON with a string 'id')")
+    return spec["id"] or None
 
 
 # --------------------------------------------------------------------------- dispatch

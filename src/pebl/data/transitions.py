@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from pebl.errors import PeblError
+from pebl.errors import PeblError, one_line
 
 REQUIRED_KEYS = (
     "observations",
@@ -128,6 +128,37 @@ def _convert_info(key: str, value: Any) -> Tensor:
     return torch.from_numpy(np.ascontiguousarray(arr, dtype=dtype))
 
 
+#: metadata entries pebl itself reads, and the types they must have when present (not None)
+METADATA_TYPES: dict[str, tuple[type, ...]] = {
+    "env": (str,), "name": (str,), "n_actions": (int,), "epsilon": (int, float), "seed": (int,),
+}
+
+
+def _check_metadata(attrs: Mapping[str, Any], actions: Tensor) -> None:
+    """Refuse metadata that pebl would misread: an entry of :data:`METADATA_TYPES` of another
+    type (booleans are not numbers here), or an ``n_actions`` that does not cover the data's
+    discrete actions."""
+    for key, types in METADATA_TYPES.items():
+        value = attrs.get(key)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, types)):
+            expected = " or ".join(t.__name__ for t in types)
+            raise PeblError(f"metadata {key}={value!r}: expected {expected}")
+    stated = attrs.get("n_actions")
+    if stated is not None and not actions.is_floating_point():
+        needed = int(actions.max()) + 1 if actions.numel() else 1
+        if stated < needed:
+            raise PeblError(f"metadata n_actions={stated} does not cover the data set's actions "
+                            f"(0..{needed - 1})")
+
+
+def require_rows(data: Transitions) -> Transitions:
+    """``data``, refused when it holds no transition (what a file loader must not return: no
+    command can use an empty data set)."""
+    if len(data) == 0:
+        raise PeblError("no transitions (an empty data set)")
+    return data
+
+
 def _json_copy(key: str, attrs: Mapping) -> dict:
     """A JSON round trip of ``attrs``: proves it can be stored and detaches it from the caller."""
     try:
@@ -217,7 +248,8 @@ class Transitions:
         return Transitions(**moved, infos=infos, attrs=dict(self.attrs))
 
     def validate(self) -> None:
-        """Check shapes, dtypes and finiteness; raise :class:`PeblError` naming the bad key."""
+        """Check shapes, dtypes, finiteness and the metadata pebl reads (``METADATA_TYPES``);
+        raise :class:`PeblError` naming the bad key."""
         if not isinstance(self.observations, Tensor):
             raise PeblError("observations: expected a torch.Tensor")
         n = len(self)
@@ -268,6 +300,7 @@ class Transitions:
                 if bool(bad.any()):
                     raise PeblError(f"{key}: NaN or inf at index {_first_bad_row(bad)}")
         _json_copy("attrs", self.attrs)
+        _check_metadata(self.attrs, self.actions)
 
     def subset(self, indices: Tensor | np.ndarray | Sequence[int] | slice) -> Transitions:
         """The transitions at ``indices`` (integer indices, a boolean mask, or a slice)."""
@@ -417,10 +450,22 @@ class Sampler:
         }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        if int(state["n"]) != len(self.data):
+        """Continue the sequence of a :meth:`state_dict`, which must be this sampler's kind:
+        the same data set size and batch size, a generator state (uint8 tensor)."""
+        if not isinstance(state, Mapping) or not {"n", "batch_size", "generator"} <= set(state):
+            raise PeblError("sampler state: expected a dict with n, batch_size and generator")
+        n, batch, gen = state["n"], state["batch_size"], state["generator"]
+        if n != len(self.data):
             raise PeblError(
-                f"sampler state is for a data set of {int(state['n'])} transitions, "
+                f"sampler state is for a data set of {n!r} transitions, "
                 f"this one has {len(self.data)}"
             )
-        self.batch_size = int(state["batch_size"])
-        self.generator.set_state(state["generator"])
+        if batch != self.batch_size:
+            raise PeblError(f"sampler state is for batches of {batch!r}, this sampler draws "
+                            f"{self.batch_size}")
+        try:
+            self.generator.set_state(gen)
+        except (RuntimeError, TypeError) as exc:
+            raise PeblError(
+                f"sampler state: not a generator state ({one_line(exc, 120)})"
+            ) from None
