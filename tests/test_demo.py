@@ -15,8 +15,8 @@ def test_demo_runs_and_reports_its_scale_numbers_and_verdict(tmp_path, capsys):
     assert "on every seed:" in out and "σ data / other actions" in out
     saved = json.loads((tmp_path / "demo.json").read_text())
     assert sorted((r["algo"], r["seed"]) for r in saved["runs"]) == [
-        ("ddqn", 0), ("ddqn", 1), ("pebl_ddqn", 0), ("pebl_ddqn", 1)]
-    pebl = next(r for r in saved["runs"] if r["algo"] == "pebl_ddqn")
+        ("ddqn", 0), ("ddqn", 1), ("pebl_ddqn_support", 0), ("pebl_ddqn_support", 1)]
+    pebl = next(r for r in saved["runs"] if r["algo"] == "pebl_ddqn_support")
     assert pebl["sigma_other_actions"] > 0 and "sigma_data_actions" in pebl
     assert set(saved["verdict"]) == {"pebl_estimate_at_or_below_return", "ddqn_overestimates",
                                      "pebl_return_at_least_ddqn"}

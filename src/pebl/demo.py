@@ -14,7 +14,9 @@ at or below the return while DDQN's over-estimates, and is PEBL's return at leas
 every seed? Nothing is chosen after seeing the numbers: the seeds, steps and data are the
 defaults below, the same on every machine.
 
-The PEBL it trains is ``--algo`` (default ``pebl_ddqn``, the thesis's method). This is a demo
+The PEBL it trains is ``--algo``: by default ``pebl_ddqn_support``, PEBL DDQN with the support
+filter (``pebl.algos.pebl_ddqn``; chosen on the development cells of results/minatar/ablation/,
+where the thesis's method, ``--algo pebl_ddqn``, collapses on narrow data). This is a demo
 scale, far below the experiments' (``results/minatar/``): it shows what the numbers look like
 and how to read them, and states its scale in what it prints.
 """
@@ -36,7 +38,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from pebl.experiments.grid import int_list
 
     p.add_argument("--run-dir", default="runs/demo")
-    p.add_argument("--algo", default="pebl_ddqn",
+    p.add_argument("--algo", default="pebl_ddqn_support",
                    help="the PEBL algorithm to show (pebl_ddqn, pebl_ddqn_support, ...)")
     p.add_argument("--seeds", type=int_list, default=(0, 1), help="comma-separated")
     p.add_argument("--steps", type=int, default=4_000)
