@@ -71,7 +71,7 @@ def test_ray_backend_gives_local_files_and_resumes_a_killed_task(tmp_path):
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     checkpoint = (tmp_path / "runs_ray" / "tiny" / "breakout" / "eps0.5" / "seed0" / "ddqn"
                   / "checkpoint.pt")
-    deadline = time.time() + 240
+    deadline = time.time() + 600  # generous: Ray runs its workers niced, slow on a busy machine
     while not checkpoint.exists() and time.time() < deadline and proc.poll() is None:
         time.sleep(0.2)
     assert checkpoint.exists(), "the Ray task never checkpointed"
@@ -80,7 +80,7 @@ def test_ray_backend_gives_local_files_and_resumes_a_killed_task(tmp_path):
     assert workers, "no Ray worker running the task"
     for pid in workers:
         os.kill(int(pid), signal.SIGKILL)
-    out, _ = proc.communicate(timeout=300)
+    out, _ = proc.communicate(timeout=600)
     assert proc.returncode == 0, out.decode()[-2000:]
     assert results_of(tmp_path, "ray") == results_of(tmp_path, "local")
     # rerunning skips the finished run (its file untouched)
