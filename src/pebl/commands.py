@@ -7,7 +7,12 @@ import json
 from importlib import resources
 from pathlib import Path
 
+from pebl.arguments import fraction
+from pebl.arguments import positive_int as _positive_int
+from pebl.arguments import seed as _seed
 from pebl.errors import PeblError
+
+_unit_fraction = fraction(0.0, 1.0, False)
 
 BUILTIN = "builtin"
 
@@ -21,31 +26,6 @@ def expert_path(game: str, expert: str = BUILTIN) -> Path:
         have = sorted(p.stem for p in path.parent.glob("*.pt"))
         raise PeblError(f"no built-in expert for {game!r}; built-in: {', '.join(have) or 'none'}")
     return path
-
-
-def _float_in_unit(text: str) -> float:
-    value = float(text)
-    if not 0.0 <= value <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text}")
-    return value
-
-
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"must be positive, got {text}")
-    return value
-
-
-def _seed(text: str) -> int:
-    """A ``--seed``: an integer in [0, 2**32 - 1] (``pebl.validate.check_seed``)."""
-    from pebl.validate import check_seed
-
-    try:
-        return check_seed(int(text))
-    except (ValueError, PeblError):
-        raise argparse.ArgumentTypeError(
-            f"must be an integer in [0, 2**32 - 1], got {text}") from None
 
 
 def check_output_path(path: str | Path) -> None:
@@ -62,7 +42,7 @@ def make_data_arguments(p: argparse.ArgumentParser) -> None:
                         "maze2d:<umaze|medium|large>[-dense] (the D4RL planner recipe) or "
                         "mujoco:<halfcheetah|hopper|walker2d>-<random|medium|medium-replay|"
                         "expert> (D4RL's locomotion recipe from pebl's SAC runs)")
-    p.add_argument("--epsilon", type=_float_in_unit, default=None, help="MinAtar: required")
+    p.add_argument("--epsilon", type=_unit_fraction, default=None, help="MinAtar: required")
     p.add_argument("--steps", type=_positive_int, default=None,
                    help="default: MinAtar 50 000; maze2d 1M / 2M / 4M (umaze / medium / large); "
                         "locomotion 1M")

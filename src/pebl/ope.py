@@ -140,6 +140,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from pebl.arguments import bootstrap_count, fraction, positive_int
 from pebl.data import Transitions
 from pebl.errors import PeblError
 from pebl.nets.qnets import QNetwork, mlp
@@ -662,38 +663,10 @@ def rollout_returns(target: TargetPolicy, make_env: Callable[[], Any], episodes:
 
 
 # --------------------------------------------------------------------------- the command
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
 
 
-def _bootstrap_count(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 0 or value == 1:
-        raise argparse.ArgumentTypeError(f"need 0 (no interval) or >= 2, got {value}")
-    return value
 
 
-def _fraction(low: float, high: float, high_open: bool) -> Callable[[str], float]:
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-        if not (low <= value < high if high_open else low <= value <= high):
-            raise argparse.ArgumentTypeError(
-                f"must be in [{low}, {high}{')' if high_open else ']'}, got {value}")
-        return value
-
-    return parse
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -701,14 +674,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                                   "expert file (src/pebl/assets/experts/*.pt)")
     p.add_argument("--dataset", required=True,
                    help="pebl HDF5 file, d4rl:<file.hdf5> or minari:<dataset id>")
-    p.add_argument("--steps", type=_positive_int, default=DEFAULT_STEPS,
+    p.add_argument("--steps", type=positive_int, default=DEFAULT_STEPS,
                    help=f"gradient steps per FQE fit (default {DEFAULT_STEPS})")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--gamma", type=_fraction(0.0, 1.0, True), default=0.99)
-    p.add_argument("--bootstrap", type=_bootstrap_count, default=DEFAULT_BOOTSTRAP,
+    p.add_argument("--gamma", type=fraction(0.0, 1.0, True), default=0.99)
+    p.add_argument("--bootstrap", type=bootstrap_count, default=DEFAULT_BOOTSTRAP,
                    help="episode-bootstrap fits for the 95%% interval (0: none; default "
                         f"{DEFAULT_BOOTSTRAP})")
-    p.add_argument("--epsilon", type=_fraction(0.0, 1.0, False), default=0.0,
+    p.add_argument("--epsilon", type=fraction(0.0, 1.0, False), default=0.0,
                    help="evaluate the epsilon-greedy version of the policy (discrete actions)")
     p.add_argument("--loss", choices=LOSSES, default="huber")
     p.add_argument("--out", default=None, help="also write the result here (JSON, atomically)")
@@ -961,12 +934,12 @@ def _validate_cli(argv: Sequence[str]) -> int:
         description="FQE against the simulator on MinAtar (writes validation.json and "
                     "estimate_vs_truth.png)")
     p.add_argument("--out-dir", default="results/ope")
-    p.add_argument("--steps", type=_positive_int, default=DEFAULT_STEPS)
-    p.add_argument("--bootstrap", type=_bootstrap_count, default=DEFAULT_BOOTSTRAP)
+    p.add_argument("--steps", type=positive_int, default=DEFAULT_STEPS)
+    p.add_argument("--bootstrap", type=bootstrap_count, default=DEFAULT_BOOTSTRAP)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--episodes", type=_positive_int, default=VALIDATION["episodes"],
+    p.add_argument("--episodes", type=positive_int, default=VALIDATION["episodes"],
                    help="rollouts per policy for the true value")
-    p.add_argument("--data-steps", type=_positive_int, default=VALIDATION["data_steps"])
+    p.add_argument("--data-steps", type=positive_int, default=VALIDATION["data_steps"])
     p.add_argument("--epsilons", default=",".join(f"{e:g}" for e in VALIDATION["epsilons"]),
                    help="comma-separated epsilons of the expert targets")
     p.add_argument("--bc-steps", type=int, default=VALIDATION["bc_steps"],

@@ -64,6 +64,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from pebl.arguments import bootstrap_count, fraction, positive_int
 from pebl.errors import PeblError
 from pebl.ope import DEFAULT_BOOTSTRAP, DEFAULT_STEPS
 
@@ -662,34 +663,10 @@ def make_report(policy_path: str | Path, dataset: str | Path, out: str | Path,
 
 
 # --------------------------------------------------------------------------- the command
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
 
 
-def _bootstrap(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 0 or value == 1:
-        raise argparse.ArgumentTypeError(f"need 0 (no interval) or >= 2, got {value}")
-    return value
 
 
-def _gamma(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not 0.0 <= value < 1.0:
-        raise argparse.ArgumentTypeError(f"must be in [0, 1), got {value}")
-    return value
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -699,13 +676,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True,
                    help="the HTML report; the JSON goes beside it (same stem, .json)")
     p.add_argument("--seed", type=int, default=0, help="state sample and FQE fits")
-    p.add_argument("--states", type=_positive_int, default=DEFAULT_STATES,
+    p.add_argument("--states", type=positive_int, default=DEFAULT_STATES,
                    help=f"data set states sigma is summarised over (default {DEFAULT_STATES})")
-    p.add_argument("--fqe-steps", type=_positive_int, default=DEFAULT_STEPS,
+    p.add_argument("--fqe-steps", type=positive_int, default=DEFAULT_STEPS,
                    help=f"gradient steps per FQE fit (default {DEFAULT_STEPS}, as pebl ope)")
-    p.add_argument("--bootstrap", type=_bootstrap, default=DEFAULT_BOOTSTRAP,
+    p.add_argument("--bootstrap", type=bootstrap_count, default=DEFAULT_BOOTSTRAP,
                    help=f"FQE bootstrap fits for the 95%% interval (default {DEFAULT_BOOTSTRAP})")
-    p.add_argument("--gamma", type=_gamma, default=0.99)
+    p.add_argument("--gamma", type=fraction(0.0, 1.0, True), default=0.99)
     p.add_argument("--no-fqe", action="store_true", help="skip off-policy evaluation")
     p.add_argument("--quiet", action="store_true", help="no per-fit progress lines on stderr")
 
