@@ -328,6 +328,8 @@ def train_expert_main(args: argparse.Namespace) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
+    if Path(args.run_dir).exists() and not Path(args.run_dir).is_dir():
+        raise PeblError(f"--run-dir {args.run_dir}: not a directory")
     if args.env is not None:
         from pebl.collect.sac_online import OnlineSACConfig, train_online_sac
 

@@ -31,7 +31,10 @@ def _parse_value(cls_name: str, field: dataclasses.Field, hint: Any, text: str) 
             return text
         if origin is tuple:
             (item, *_) = typing.get_args(hint)
-            return tuple(item(v) for v in text.split(",") if v.strip())
+            parts = [v.strip() for v in text.split(",")]
+            if text.strip() and not all(parts):
+                raise ValueError(text)  # "16,,16": an empty item is a typo, not a layer
+            return tuple(item(v) for v in parts if v)
         if origin in (typing.Union, types.UnionType):
             args = [a for a in typing.get_args(hint) if a is not type(None)]
             if text.lower() in ("none", "null"):

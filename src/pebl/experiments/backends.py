@@ -72,7 +72,8 @@ def check_backend_arguments(args: argparse.Namespace) -> None:
     if getattr(args, "jobs", 1) < 1:
         raise PeblError(f"--jobs must be >= 1, got {args.jobs}")
     cpus = getattr(args, "cpus_per_run", None)
-    if (cpus is not None and cpus < 1) or getattr(args, "gpus_per_run", 0.0) < 0:
+    gpus = getattr(args, "gpus_per_run", 0.0)
+    if (cpus is not None and cpus < 1) or not 0.0 <= gpus < float("inf"):
         raise PeblError("--cpus-per-run must be >= 1 and --gpus-per-run >= 0")
     if getattr(args, "backend", "local") == "ray":
         try:

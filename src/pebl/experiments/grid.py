@@ -69,8 +69,11 @@ def speed_label(result: dict) -> str:
 
 def _list_of(kind: Callable[[str], object], what: str) -> Callable[[str], tuple]:
     def parse(text: str) -> tuple:
+        parts = [v.strip() for v in text.split(",")]
         try:
-            return tuple(kind(v.strip()) for v in text.split(",") if v.strip())
+            if not all(parts):  # "" or "1,,2"
+                raise ValueError(text)
+            return tuple(kind(v) for v in parts)
         except ValueError:
             raise argparse.ArgumentTypeError(
                 f"not a comma-separated list of {what}: {text!r}") from None
@@ -82,6 +85,26 @@ def _list_of(kind: Callable[[str], object], what: str) -> Callable[[str], tuple]
 float_list = _list_of(float, "numbers")
 int_list = _list_of(int, "integers")
 name_list = _list_of(str, "names")
+
+
+def check_grid_arguments(args: argparse.Namespace) -> None:
+    """Refuse overrides that parse but make no sense, before any plan or work: seeds outside
+    [0, 2**32 - 1], epsilons outside [0, 1] (or not finite), steps or episodes below 1, an
+    unknown device."""
+    import math
+
+    from pebl.validate import check_device, check_seed
+
+    for seed in getattr(args, "seeds", None) or ():
+        check_seed(seed, "--seeds")
+    for eps in getattr(args, "epsilons", None) or ():
+        if not (math.isfinite(eps) and 0.0 <= eps <= 1.0):
+            raise PeblError(f"--epsilons {eps}: must be in [0, 1]")
+    for name in ("steps", "episodes"):
+        value = getattr(args, name, None)
+        if value is not None and value < 1:
+            raise PeblError(f"--{name} {value}: must be >= 1")
+    check_device(getattr(args, "device", "cpu"))
 
 
 def grid_train_config(args: argparse.Namespace, steps: int, episodes: int,

@@ -51,8 +51,12 @@ def parse_queue(path: Path) -> list[Job]:
     """The jobs of a queue file, in order; a malformed line is an error naming it."""
     if not path.is_file():
         raise PeblError(f"queue {path}: no such file")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise PeblError(f"queue {path}: not a readable text file ({type(exc).__name__})") from None
     jobs = []
-    for number, raw in enumerate(path.read_text().splitlines(), start=1):
+    for number, raw in enumerate(text.splitlines(), start=1):
         text = raw.strip()
         if not text or text.startswith("#"):
             continue
@@ -149,6 +153,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    state = Path(args.state)
+    if state.exists() and not state.is_dir():
+        raise PeblError(f"--state {state}: not a directory")
+    parse_queue(Path(args.queue))  # a malformed queue is refused before any job
     failures = run_queue(Path(args.queue), Path(args.state), args.commit, args.once)
     print(f"[queue] nothing left to take ({failures} failed)", file=sys.stderr)
     return 1 if failures else 0

@@ -20,6 +20,7 @@ from pathlib import Path
 from pebl.commands import speed_arguments
 from pebl.errors import PeblError
 from pebl.experiments.backends import add_backend_arguments, check_backend_arguments
+from pebl.experiments.grid import check_grid_arguments
 
 EXPERIMENTS = {"minatar": "pebl.experiments.minatar", "maze2d": "pebl.experiments.maze2d",
                "locomotion": "pebl.experiments.locomotion"}
@@ -84,6 +85,8 @@ def describe_plan(name: str, runs: list[tuple[Path, str, int]]) -> str:
 
 def experiment_main(args: argparse.Namespace) -> int:
     module = importlib.import_module(EXPERIMENTS[args.name])
+    check_grid_arguments(args)
+    check_backend_arguments(args)
     if args.profile is None:
         args.profile = "thesis"
         args.results = str(results_dir(args.name, args.profile, args.results))
@@ -93,7 +96,6 @@ def experiment_main(args: argparse.Namespace) -> int:
                         "(--profile thesis runs the plan above)")
     args.results = str(results_dir(args.name, args.profile, args.results))
     prof = module.PROFILES[args.profile]
-    check_backend_arguments(args)
     print(f"pebl experiment {args.name} --profile {args.profile}: "
           f"{describe_plan(args.name, module.planned_runs(args, prof))}", flush=True)
     failed = module.run_grid(args, prof)
