@@ -91,10 +91,14 @@ class PeblDDQNFrozenPriorConfig(PeblDDQNConfig):
 
 @dataclass(frozen=True)
 class PeblDDQNSupportConfig(PeblDDQNConfig):
-    """The registry's ``pebl_ddqn_support``: PEBL DDQN with the support filter (tau as
-    discrete BCQ's 0.3), so grids and result files keep it apart from ``pebl_ddqn``."""
+    """The registry's ``pebl_ddqn_support``, the improved PEBL DDQN: the support filter (tau as
+    discrete BCQ's 0.3) and priors of scale beta = 1, both chosen on the development cells of
+    results/minatar/ablation/ (Breakout and SpaceInvaders at epsilon 0.2 and 0.8, seed 0):
+    mean return relative to the best of BC / BCQ / DDQN there 0.96 with beta = 1 against 0.75
+    with the thesis's beta = 10."""
 
     support_threshold: float = 0.3
+    prior_scale: float = 1.0
 
 
 class PeblDDQN(Algorithm):
