@@ -179,9 +179,9 @@ class EnsembleQPolicy(InferenceModule):
         lower = mean - self.c_pi * std
         ranked = lower
         if logits is not None:
-            probs = logits.float().softmax(-1)
-            allowed = probs >= self.support_threshold * probs.max(-1, keepdim=True).values
-            ranked = lower.masked_fill(~allowed, -torch.inf)
+            from pebl.algos.pebl_ddqn import supported
+
+            ranked = lower.masked_fill(~supported(logits, self.support_threshold), -torch.inf)
         return mean, std, lower, ranked
 
     def act(self, obs: Tensor) -> Tensor:

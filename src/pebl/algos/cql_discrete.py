@@ -27,7 +27,6 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from pebl.algos.base import clip_and_step, hard_update, huber
 from pebl.algos.ddqn import DDQN
 from pebl.data import Batch
 from pebl.errors import PeblError
@@ -68,21 +67,7 @@ class DiscreteCQL(DDQN):
             raise PeblError(f"cql_discrete: alpha must be >= 0, got {config.alpha}")
         super().__init__(obs_shape, n_actions, config, device)  # type: ignore[arg-type]
 
-    def update(self, batch: Batch) -> dict[str, Tensor]:
-        y = self.td_target(batch)
-        q_all = self.q(batch.obs)
-        q = q_all.gather(1, batch.action.unsqueeze(1)).squeeze(1)
-        td_loss = huber(q, y).mean()
+    def extra_loss(self, q_all: Tensor, batch: Batch) -> tuple[Tensor, dict[str, Tensor]]:
+        """``alpha * R``; DDQN's update adds it to the TD loss."""
         regulariser = cql_regulariser(q_all, batch.action)
-        loss = td_loss + self.config.alpha * regulariser
-        self.opt.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = clip_and_step(self.opt, self.params, self.config.grad_clip)
-        self.updates += 1
-        if int(self.updates) % self.config.target_update_every == 0:
-            hard_update(self.q_target, self.q)
-        return {
-            "loss": loss.detach(), "td_loss": td_loss.detach(),
-            "cql_regulariser": regulariser.detach(), "grad_norm": grad_norm,
-            "q_data_mean": q.detach().mean(), "target_mean": y.mean(),
-        }
+        return self.config.alpha * regulariser, {"cql_regulariser": regulariser.detach()}

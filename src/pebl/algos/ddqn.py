@@ -56,20 +56,30 @@ class DDQN(Algorithm):
             next_q = self.q_target(batch.next_obs).gather(1, next_action).squeeze(1)
             return batch.reward + self.config.gamma * (1.0 - batch.terminal) * next_q
 
+    def extra_loss(self, q_all: Tensor, batch: Batch) -> tuple[Tensor | None, dict[str, Tensor]]:
+        """A term added to the TD loss (None: none) and its metrics; discrete CQL's regulariser."""
+        return None, {}
+
     def update(self, batch: Batch) -> dict[str, Tensor]:
         y = self.td_target(batch)
-        q = self.q(batch.obs).gather(1, batch.action.unsqueeze(1)).squeeze(1)
-        loss = huber(q, y).mean()
+        q_all = self.q(batch.obs)
+        q = q_all.gather(1, batch.action.unsqueeze(1)).squeeze(1)
+        td_loss = huber(q, y).mean()
+        extra, extra_metrics = self.extra_loss(q_all, batch)
+        loss = td_loss if extra is None else td_loss + extra
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = clip_and_step(self.opt, self.params, self.config.grad_clip)
         self.updates += 1
         if int(self.updates) % self.config.target_update_every == 0:
             hard_update(self.q_target, self.q)
-        return {
+        metrics = {
             "loss": loss.detach(), "grad_norm": grad_norm,
             "q_data_mean": q.detach().mean(), "target_mean": y.mean(),
         }
+        if extra is not None:
+            metrics["td_loss"] = td_loss.detach()
+        return metrics | extra_metrics
 
     @torch.no_grad()
     def act(self, obs: Tensor, deterministic: bool = True) -> Tensor:
