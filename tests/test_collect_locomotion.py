@@ -289,3 +289,27 @@ def test_make_data_cli_refuses_bad_names_and_paths(tmp_path, capsys):
 
     loaded = load_hdf5(out)
     assert loaded.attrs["dataset"] == "hopper-expert" and len(loaded) <= 1500
+
+
+def test_the_expert_is_the_best_late_candidate_re_evaluated(tmp_path, monkeypatch):
+    """Every actor evaluated from CANDIDATES_FROM on is kept; the expert is the one with the
+    best mean over fresh episodes, and the medium target is a third of that return."""
+    from pebl.collect.locomotion import load_actor
+
+    monkeypatch.setattr(sac_online, "CANDIDATES_FROM", 0.3)
+    monkeypatch.setattr(sac_online, "SELECT_EPISODES", 3)
+    expert = train_online_sac(TINY, tmp_path, progress=False)
+    report = json.loads((tmp_path / "expert.json").read_text())
+    steps = [row["step"] for row in report["candidates"]]
+    assert steps == [300, 600, 900]  # the final actor is the last candidate
+    assert all((tmp_path / row["file"]).is_file() for row in report["candidates"])
+    best = max(report["candidates"], key=lambda r: r["return_mean"])
+    assert report["chosen"] == best
+    assert expert.read_bytes() == (tmp_path / best["file"]).read_bytes()
+    assert (tmp_path / "final.pt").is_file()
+    actor, _ = load_actor(expert)  # the chosen mean is reproducible from the file alone
+    again = sac_online.evaluate_policy(actor, "hopper", 3, seed=sac_online.SELECT_SEED)
+    assert float(np.mean(again)) == pytest.approx(best["return_mean"])
+    medium = json.loads((tmp_path / "medium.json").read_text())
+    assert medium["expert_return"] == best["return_mean"]
+    assert medium["target_return"] == pytest.approx(best["return_mean"] / 3)

@@ -25,7 +25,18 @@ rewards must match the logged ones, or the resume is refused), so the run contin
 as if never stopped. The same replay regenerates medium-replay from the committed log.
 ``history.json`` is the learning curve; ``metrics.csv`` the training metrics; ``snapshots/``
 the actors evaluated inside ``snapshot_window`` (fractions of D4RL's expert reference return),
-where the medium policy is chosen from.
+where the medium policy is chosen from, and every actor evaluated in the last
+``1 - CANDIDATES_FROM`` of the run (the expert's candidates).
+
+The expert is chosen, not just the last actor. Online SAC's 10-episode evaluations swing by a
+third from one evaluation to the next late in training (hopper: 2 392 to 3 342 between 420k and
+490k steps), so the final actor can be one of the poor ones. When the run ends, every candidate
+(the late snapshots and the final actor) is evaluated anew over ``SELECT_EPISODES`` episodes
+whose reset seeds no training evaluation used, and the best mean becomes ``expert.pt``
+(``expert.json`` lists every candidate; ``final.pt`` is the last actor). The choice uses the
+simulator only, as D4RL's online agents did; the data set's own return, measured afterwards on
+1M fresh transitions, is the unbiased number. The medium snapshot is then the one nearest a
+third of the chosen expert's re-evaluated return.
 """
 
 from __future__ import annotations
@@ -48,6 +59,9 @@ from pebl.io import atomic_path, load_torch, save_torch, write_json
 from pebl.speed import SpeedOptions
 
 KIND = "pebl-sac-online"
+CANDIDATES_FROM = 0.8  # the actors evaluated in the last 20 % of the run are expert candidates
+SELECT_EPISODES = 50  # fresh evaluation episodes per candidate when choosing the expert
+SELECT_SEED = 2_000_000_000  # their reset seeds (training evaluations use 1_000_000 + step)
 
 
 @dataclass(frozen=True)
@@ -439,7 +453,8 @@ def train_online_sac(
                     "elapsed_s": round(time.time() - t0, 1),
                 }
             )
-            if window[0] <= history[-1]["eval_return_mean"] <= window[1]:
+            late = step >= CANDIDATES_FROM * cfg.total_steps
+            if late or window[0] <= history[-1]["eval_return_mean"] <= window[1]:
                 save_policy(
                     run_dir / "snapshots" / f"step{step:07d}.pt",
                     algo.actor.state_dict(),
@@ -462,36 +477,80 @@ def train_online_sac(
         seeds.pop()  # the reset after the last step started no logged episode
     checkpoint()
     write_metrics()
-    final = run_dir / "expert.pt"
     save_policy(
-        final,
+        run_dir / "final.pt",
         algo.actor.state_dict(),
         cfg,
         {"step": step, "eval": history[-1] if history else None},
     )
     write_json(run_dir / "history.json", history)
-    select_medium(run_dir, history=history)
-    return final
+    return select_expert(run_dir, cfg, progress=progress)
+
+
+def select_expert(run_dir: Path, cfg: OnlineSACConfig, progress: bool = True) -> Path:
+    """Evaluate every expert candidate (the snapshots from ``CANDIDATES_FROM`` of the run on,
+    the final actor's included) over ``SELECT_EPISODES`` fresh episodes, write the best
+    to ``expert.pt`` (last: it marks the run finished), ``expert.json``, and ``medium.pt``."""
+    import shutil
+
+    from pebl.collect.locomotion import load_actor
+
+    first = CANDIDATES_FROM * cfg.total_steps
+    candidates = [
+        p
+        for p in sorted((run_dir / "snapshots").glob("step*.pt"))
+        if p.stem[4:].isdigit() and int(p.stem[4:]) >= first
+    ]
+    rows = []  # the last evaluation (step total_steps) is always among them
+    for path in tqdm(candidates, desc="choosing the expert", disable=not progress):
+        actor, _ = load_actor(path)
+        returns = evaluate_policy(actor, cfg.task, SELECT_EPISODES, seed=SELECT_SEED)
+        rows.append(
+            {
+                "file": path.relative_to(run_dir).as_posix(),
+                "step": int(path.stem[4:]),
+                "return_mean": float(np.mean(returns)),
+                "return_std": float(np.std(returns)),
+            }
+        )
+    best = max(rows, key=lambda r: (r["return_mean"], r["step"]))
+    write_json(
+        run_dir / "expert.json",
+        {
+            "protocol": (
+                f"every actor evaluated from step {int(first)} on (the final one included), "
+                f"evaluated over {SELECT_EPISODES} episodes (reset seeds {SELECT_SEED} + i); "
+                "the highest mean return is the expert"
+            ),
+            "chosen": best,
+            "candidates": rows,
+        },
+    )
+    select_medium(run_dir, expert_return=best["return_mean"])
+    with atomic_path(run_dir / "expert.pt") as tmp:
+        shutil.copyfile(run_dir / best["file"], tmp)
+    return run_dir / "expert.pt"
 
 
 def select_medium(
-    run_dir: str | Path, fraction: float = 1 / 3, history: list[dict] | None = None
+    run_dir: str | Path, expert_return: float | None = None, fraction: float = 1 / 3
 ) -> Path | None:
-    """Copy the snapshot whose evaluated return is closest to ``fraction`` of the expert's
-    (the final evaluation) to ``medium.pt``; None if no snapshot was kept. ``history``: the
-    learning curve (default: the run directory's ``history.json``)."""
+    """Copy the snapshot whose evaluated return is closest to ``fraction`` of
+    ``expert_return`` (default: the learning curve's last evaluation) to ``medium.pt``; None
+    if no snapshot was kept."""
     import shutil
 
     run_dir = Path(run_dir)
-    if history is None:
-        try:
-            history = json.loads((run_dir / "history.json").read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise PeblError(f"{run_dir / 'history.json'}: not readable ({exc})") from None
+    try:
+        history = json.loads((run_dir / "history.json").read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise PeblError(f"{run_dir / 'history.json'}: not readable ({exc})") from None
     if not isinstance(history, list) or not history:
         raise PeblError(f"{run_dir}: no evaluations in the learning curve")
     try:
-        target = fraction * float(history[-1]["eval_return_mean"])
+        if expert_return is None:
+            expert_return = float(history[-1]["eval_return_mean"])
+        target = fraction * expert_return
         by_step = {int(h["step"]): float(h["eval_return_mean"]) for h in history}
     except (KeyError, TypeError, ValueError):
         raise PeblError(
@@ -513,7 +572,7 @@ def select_medium(
             "snapshot": best.name,
             "step": int(best.stem[4:]),
             "eval_return_mean": by_step[int(best.stem[4:])],
-            "expert_return": history[-1]["eval_return_mean"],
+            "expert_return": expert_return,
             "target_fraction": fraction,
             "target_return": target,
         },
