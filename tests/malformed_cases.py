@@ -736,6 +736,7 @@ def generate_cases() -> list[Case]:
         "train-expert: --run-dir is a file",
         lambda t, s: ((t / "f").write_text("x"), texp(t, "--run-dir", str(t / "f")))[1],
     )
+    add("train-expert: --compile for a MinAtar expert", lambda t, s: texp(t, "--compile"))
     add(
         "train-expert: --export-to without a run",
         lambda t, s: texp(t, "--export-to", str(t / "e.pt")),

@@ -310,6 +310,12 @@ def train_expert_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=_positive_int, default=1, help="torch CPU threads")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument(
+        "--compile",
+        action="store_true",
+        help="locomotion: torch.compile SAC's update maths (~1.5x here; float reassociation, "
+        "so a run resumed with another setting continues with other rounding)",
+    )
+    p.add_argument(
         "--export-to",
         default=None,
         metavar="PATH",
@@ -338,15 +344,22 @@ def train_expert_main(args: argparse.Namespace) -> int:
                 "--export-to is for MinAtar experts; a locomotion run writes its "
                 "policy files itself (expert.pt, snapshots/)"
             )
+        from pebl.speed import SpeedOptions, keep_freed_memory
+
+        keep_freed_memory()
         path = train_online_sac(
             OnlineSACConfig(task=task, total_steps=args.steps, seed=args.seed),
             args.run_dir,
             progress=not args.no_progress,
+            speed=SpeedOptions(compile=args.compile),
         )
         print(f"expert: {path}")
         return 0
 
     from pebl.collect.dqn_expert import ExpertConfig, export_expert, train_expert
+
+    if args.compile:
+        raise PeblError("--compile is for locomotion runs (--env); MinAtar experts run eager")
 
     if args.export_to:
         from pebl.validate import check_output_path as check

@@ -450,6 +450,7 @@ def train_online_sac(
                     "eval_return_std": float(np.std(returns)),
                     "train_return_last10": float(np.mean(recent)) if recent else None,
                     "episodes": len(episode_returns),
+                    "compiled": speed is not None and speed.compile,
                     "elapsed_s": round(time.time() - t0, 1),
                 }
             )
