@@ -9,7 +9,13 @@ Runs in a separate virtual environment with d3rlpy (it pins gymnasium 1.0.0, peb
         --seed 0 --out runs/public_baselines/maze2d-umaze_cql_seed0
 
 Each algorithm runs with d3rlpy's own defaults (``CQLConfig()`` etc., printed into
-``settings.json``), so the check compares pebl against the library as a user gets it. The
+``settings.json``), so the check compares pebl against the library as a user gets it.
+
+Resumable: every ``--checkpoint-every`` steps (default 1 000) the networks and optimizers
+(d3rlpy's ``save_model``), the step count and the numpy and torch random states are written to
+``--out`` (``checkpoint.d3``, ``progress.npz``, atomically); rerunning the same command resumes
+from there, so a killed run loses at most that many steps. A resumed run draws the same batches
+as one never stopped. The mean losses of each chunk go to ``losses.csv``. The
 trained policy is saved as TorchScript (``policy.pt``: observation -> deterministic action);
 ``evaluate_d3rlpy.py`` (in pebl's environment) evaluates it on pebl's environment with pebl's
 evaluation seeds and writes the result file. Nothing here is part of the pebl package.
@@ -18,7 +24,9 @@ evaluation seeds and writes the result file. Nothing here is part of the pebl pa
 from __future__ import annotations
 
 import argparse
+import csv
 import json
+import os
 import platform
 import time
 from pathlib import Path
@@ -48,6 +56,48 @@ def load(path: str) -> d3rlpy.dataset.MDPDataset:
     return d3rlpy.dataset.MDPDataset(obs, actions, rewards, terminals, timeouts=timeouts)
 
 
+def save_progress(out: Path, algo, step: int, wall: float) -> None:
+    """The checkpoint: networks + optimizers, then the counters and random states (last: a
+    kill between the two leaves the previous, consistent pair, checked by step)."""
+    tmp = out / "checkpoint.d3.tmp"
+    algo.save_model(str(tmp))
+    os.replace(tmp, out / "checkpoint.d3")
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    with open(out / "progress.npz.tmp", "wb") as f:
+        np.savez(
+            f,
+            step=step,
+            wall=wall,
+            np_keys=keys,
+            np_pos=pos,
+            np_has_gauss=has_gauss,
+            np_cached=cached,
+            torch_rng=torch.get_rng_state().numpy(),
+        )
+    os.replace(out / "progress.npz.tmp", out / "progress.npz")
+
+
+def load_progress(out: Path, algo) -> tuple[int, float]:
+    """Restore a checkpoint written by :func:`save_progress`; (0, 0.0) if there is none."""
+    if not (out / "progress.npz").exists():
+        return 0, 0.0
+    with np.load(out / "progress.npz") as p:
+        algo.load_model(str(out / "checkpoint.d3"))
+        np.random.set_state(
+            (
+                "MT19937",
+                p["np_keys"],
+                int(p["np_pos"]),
+                int(p["np_has_gauss"]),
+                float(p["np_cached"]),
+            )
+        )
+        torch.set_rng_state(torch.from_numpy(p["torch_rng"]))
+        step, wall = int(p["step"]), float(p["wall"])
+    algo._grad_step = step  # what d3rlpy's own loop would have counted
+    return step, wall
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--dataset", required=True)
@@ -55,25 +105,54 @@ def main() -> None:
     p.add_argument("--steps", type=int, required=True)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True)
+    p.add_argument("--checkpoint-every", type=int, default=1_000)
     args = p.parse_args()
+    if args.steps <= 0 or args.checkpoint_every <= 0:
+        p.error("--steps and --checkpoint-every must be > 0")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if (out / "policy.pt").exists() and (out / "settings.json").exists():
+        print(f"{out}: finished")
+        return
     d3rlpy.seed(args.seed)
     torch.set_num_threads(1)
     dataset = load(args.dataset)
     config = CONFIGS[args.algo]()
     algo = config.create(device="cpu:0")
+    algo.build_with_dataset(dataset)
+    done, wall_before = load_progress(out, algo)
+    losses_path = out / "losses.csv"
+    if losses_path.exists():  # rows past the checkpoint belong to a chunk that will be redone
+        with losses_path.open() as f:
+            rows = [r for r in csv.DictReader(f) if int(r["step"]) <= done]
+        with losses_path.open("w", newline="") as f:
+            if rows:
+                writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+                writer.writeheader()
+                writer.writerows(rows)
     start = time.time()
-    algo.fit(
-        dataset,
-        n_steps=args.steps,
-        n_steps_per_epoch=min(10_000, args.steps),
-        experiment_name="fit",
-        with_timestamp=False,
-        show_progress=False,
-        logger_adapter=d3rlpy.logging.FileAdapterFactory(root_dir=str(out / "logs")),
-    )
-    wall = time.time() - start
+    while done < args.steps:
+        chunk = min(args.checkpoint_every, args.steps - done)
+        results = algo.fit(
+            dataset,
+            n_steps=chunk,
+            n_steps_per_epoch=chunk,
+            experiment_name="fit",
+            with_timestamp=False,
+            show_progress=False,
+            save_interval=10**9,
+            logger_adapter=d3rlpy.logging.NoopAdapterFactory(),
+        )
+        done += chunk
+        row = {"step": done, **{k: float(v) for k, v in results[-1][1].items()}}
+        new_file = not losses_path.exists() or losses_path.stat().st_size == 0
+        with losses_path.open("a", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(row))
+            if new_file:
+                writer.writeheader()
+            writer.writerow(row)
+        save_progress(out, algo, done, wall_before + time.time() - start)
+    wall = wall_before + time.time() - start
     algo.save_policy(str(out / "policy.pt"))
     (out / "settings.json").write_text(
         json.dumps(
@@ -85,6 +164,7 @@ def main() -> None:
                 "dataset": args.dataset,
                 "gradient_steps": args.steps,
                 "seed": args.seed,
+                "checkpoint_every": args.checkpoint_every,
                 "wall_time_s": wall,
                 "torch": torch.__version__,
                 "machine": platform.processor() or platform.machine(),
