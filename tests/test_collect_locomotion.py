@@ -313,3 +313,23 @@ def test_the_expert_is_the_best_late_candidate_re_evaluated(tmp_path, monkeypatc
     medium = json.loads((tmp_path / "medium.json").read_text())
     assert medium["expert_return"] == best["return_mean"]
     assert medium["target_return"] == pytest.approx(best["return_mean"] / 3)
+
+
+def test_make_data_summary_sets_the_data_beside_d4rls_average(tmp_path):
+    """--summary writes the data set's record with D4RL's -v2 average of the same name and
+    rebuilds the folder's table; a --summary that is not a .json file is refused first."""
+    from pebl.cli import main
+    from pebl.envs.scores import D4RL_V2_DATASET_RETURNS, normalized_score
+
+    out, record = tmp_path / "d.hdf5", tmp_path / "sets" / "hopper-random.json"
+    args = ["make-data", "--env", "mujoco:hopper-random", "--steps", "1500", "--out", str(out)]
+    assert main([*args, "--summary", str(tmp_path / "r.txt")]) == 2
+    assert not out.exists()
+    assert main([*args, "--summary", str(record)]) == 0
+    r = json.loads(record.read_text())
+    assert r["dataset"] == "hopper-random" and r["command"] and r["size"] <= 1500
+    assert r["d4rl_v2_episode_return_mean"] == D4RL_V2_DATASET_RETURNS["hopper-random"]
+    assert r["d4rl_v2_normalized_score"] == pytest.approx(normalized_score("hopper", 18.4))
+    table = (record.parent / "summary.md").read_text()
+    row = next(line for line in table.splitlines() if line.startswith("| hopper-random"))
+    assert f"{r['episode_return_mean']:.1f}" in row and "18.4" in row

@@ -54,6 +54,13 @@ def make_data_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--out", required=True, help="output HDF5 file")
     p.add_argument(
+        "--summary",
+        default=None,
+        metavar="FILE.json",
+        help="also write a small JSON record of the data set (metadata, command, versions; "
+        "locomotion: D4RL's -v2 average beside it) and rebuild summary.md beside it",
+    )
+    p.add_argument(
         "--no-compress",
         action="store_true",
         help="write without gzip (maze2d files are always compressed)",
@@ -64,6 +71,12 @@ def make_data_main(args: argparse.Namespace) -> int:
     from pebl.collect.datasets import make_dataset
 
     check_output_path(args.out)
+    if args.summary is not None:
+        from pebl.validate import check_output_path as check
+
+        if not str(args.summary).endswith(".json"):
+            raise PeblError(f"--summary {args.summary}: must name a .json file")
+        check(args.summary, "--summary")
     data = make_dataset(
         args.env,
         args.out,
@@ -74,6 +87,10 @@ def make_data_main(args: argparse.Namespace) -> int:
         policy_dir=args.policy_dir,
         compress=not args.no_compress,
     )
+    if args.summary is not None:
+        from pebl.collect.datasets import write_dataset_summary
+
+        write_dataset_summary(data, args.out, args.summary)
     print(json.dumps({"out": args.out, **data.attrs}, default=str))
     return 0
 

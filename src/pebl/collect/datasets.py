@@ -144,3 +144,71 @@ def make_dataset(
         f"unknown environment {env!r}; valid: minatar:<game>, "
         "maze2d:<umaze|medium|large>[-dense], mujoco:<task>-<kind>"
     )
+
+
+def write_dataset_summary(data: Transitions, out: str | Path, summary: str | Path) -> Path:
+    """``summary``: a small JSON record of a generated data set (its metadata, the command,
+    versions and machine; for a locomotion set D4RL's -v2 average beside its own), then the
+    table ``summary.md`` of every such record in the same folder, rebuilt."""
+    from pebl.envs.scores import D4RL_V2_DATASET_RETURNS, normalized_score
+    from pebl.io import write_json
+    from pebl.provenance import command_line, machine_info, package_versions
+
+    summary = Path(summary)
+    record: dict = {
+        "command": command_line(),
+        "file": str(out),
+        "size": len(data),
+        **{k: v for k, v in data.attrs.items()},
+        "versions": package_versions(),
+        "machine": machine_info(),
+    }
+    d4rl = D4RL_V2_DATASET_RETURNS.get(str(data.attrs.get("dataset")))
+    if d4rl is not None:
+        record["d4rl_v2_episode_return_mean"] = d4rl
+        record["d4rl_v2_normalized_score"] = normalized_score(str(data.attrs["env"]), d4rl)
+    write_json(summary, record)
+    write_summary_table(summary.parent)
+    return summary
+
+
+def write_summary_table(folder: str | Path) -> Path:
+    """``folder/summary.md``: one row per data-set record (``*.json``) in ``folder``."""
+    import json
+
+    from pebl.io import atomic_path
+
+    folder = Path(folder)
+    rows = []
+    for path in sorted(folder.glob("*.json")):
+        try:
+            r = json.loads(path.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+            raise PeblError(f"{path}: not a data-set record (JSON)") from None
+        if isinstance(r, dict) and "episode_return_mean" in r:
+            rows.append(r)
+
+    def num(v: object, fmt: str = ".1f") -> str:
+        return "—" if not isinstance(v, int | float) else format(v, fmt)
+
+    lines = [
+        "Generated data sets: mean episode return (normalised score) beside D4RL's -v2 file of",
+        "the same name where there is one. Rebuilt by `pebl make-data ... --summary`.",
+        "",
+        "| data set | transitions | episodes | mean return (normalised) | D4RL -v2 (normalised) "
+        "| policy step | seed |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        ours = f"{num(r.get('episode_return_mean'))} ({num(r.get('normalized_score'))})"
+        d4rl = r.get("d4rl_v2_episode_return_mean")
+        theirs = "—" if d4rl is None else f"{num(d4rl)} ({num(r.get('d4rl_v2_normalized_score'))})"
+        lines.append(
+            f"| {r.get('dataset', r.get('env'))} | {r.get('size', '—')} | "
+            f"{r.get('episodes', '—')} | {ours} | {theirs} | {r.get('policy_step') or '—'} | "
+            f"{r.get('seed', '—')} |"
+        )
+    out = folder / "summary.md"
+    with atomic_path(out) as tmp:
+        tmp.write_text("\n".join(lines) + "\n")
+    return out

@@ -40,6 +40,25 @@ LOCOMOTION_REFERENCES: dict[str, tuple[float, float]] = {
     "walker2d": (1.629008, 4592.3),
 }
 
+# The mean episode return of D4RL's own -v2 locomotion files, for setting pebl's regenerated
+# data sets beside them (pebl cannot download the files). Computed from the files by two
+# public repositories that agree: YuweiYin/UBC_CPSC_533V (Project/log/get_offline_data/*.log,
+# commit 9f2592a6) and RamiRibat/decision-transformer-ammi (gym/config/dt_gym_*.py, 0b559e1d).
+D4RL_V2_DATASET_RETURNS: dict[str, float] = {
+    "hopper-random": 18.4,
+    "hopper-medium": 1422.1,
+    "hopper-medium-replay": 467.3,
+    "hopper-expert": 3511.4,
+    "walker2d-random": 1.9,
+    "walker2d-medium": 2852.1,
+    "walker2d-medium-replay": 682.7,
+    "walker2d-expert": 4920.5,
+    "halfcheetah-random": -288.8,
+    "halfcheetah-medium": 4770.3,
+    "halfcheetah-medium-replay": 3093.3,
+    "halfcheetah-expert": 10656.4,
+}
+
 _MAZE_ID = re.compile(r"^maze2d:(umaze|medium|large)(-dense|-sparse)?$")
 _MAZE_D4RL = re.compile(r"^maze2d-(umaze|medium|large)(-dense|-sparse)?-v1$")
 _LOCO = re.compile(
