@@ -94,8 +94,10 @@ class Profile:
 PROFILES = {
     # The thesis protocol: D4RL's four kinds, 1M gradient steps, 100 final episodes.
     "thesis": Profile(1_000_000, (0, 1, 2), 100, 50_000, 10, KINDS),
-    # What this 2-core machine runs: see results/locomotion/README.md.
-    "small": Profile(50_000, (0, 1), 10, 10_000, 5),
+    # What this 2-core machine runs: see results/locomotion/README.md. PEBL SAC gathers its
+    # critics' priors at the data's (s, a) from a table built once (the same function, ~10 %
+    # fewer FLOP an update: it pays for its build within a 50k-step run; benchmarks/README.md).
+    "small": Profile(50_000, (0, 1), 10, 10_000, 5, overrides=(("cache_data_priors", "true"),)),
     # For tests and smoke runs only.
     "tiny": Profile(
         40,
