@@ -284,6 +284,50 @@ def test_frozen_prior_cache_matches_the_online_priors():
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("variant", [{}, {"prior_torso": "frozen"}, {"support_threshold": 0.3}])
+def test_target_cache_gives_the_uncached_updates_across_target_updates(variant):
+    """cache_target: the target net's values at s' from a table rebuilt after every target
+    update give the updates the target forward pass gives, through several target updates
+    and a checkpoint reload (the table of another target network is not reused)."""
+    from pebl.data import Sampler, Transitions
+
+    g = torch.Generator().manual_seed(6)
+    n = 60
+    data = Transitions(
+        observations=torch.rand(n, *OBS, generator=g) > 0.5,
+        actions=torch.randint(6, (n,), generator=g),
+        rewards=torch.rand(n, generator=g),
+        terminals=torch.rand(n, generator=g) > 0.9,
+        timeouts=torch.zeros(n, dtype=torch.bool),
+        next_observations=torch.rand(n, *OBS, generator=g) > 0.5,
+    )
+    masks = torch.rand(n, 3, generator=g) > 0.2
+    kw = {"heads": 3, "hidden": (8,), "batch_size": 16, "target_update_every": 3, **variant}
+    torch.manual_seed(7)
+    cached = PeblDDQN(OBS, 6, PeblDDQNConfig(cache_target=True, **kw))
+    plain = PeblDDQN(OBS, 6, PeblDDQNConfig(**kw))
+    plain.load_state_dict(cached.state_dict())
+    cached.attach_data(data)
+    plain.attach_data(data)
+    sampler = Sampler(data, 16, seed=0, masks=masks)
+    for step in range(10):
+        if step == 5:  # another run's checkpoint at the same update count: other target net
+            torch.manual_seed(8)
+            other = PeblDDQN(OBS, 6, PeblDDQNConfig(**kw))
+            other.updates.fill_(int(cached.updates))
+            cached.load_state_dict(other.state_dict())
+            plain.load_state_dict(other.state_dict())
+        batch = sampler.sample()
+        table = cached.cached_target(batch.index)
+        torch.testing.assert_close(table, cached.q_target(batch.next_obs), rtol=1e-5, atol=1e-6)
+        m_cached, m_plain = cached.update(batch), plain.update(batch)
+        for key in ("loss", "target_mean"):
+            torch.testing.assert_close(m_cached[key], m_plain[key], rtol=1e-5, atol=1e-6)
+    for a, b in zip(cached.params, plain.params, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    assert cached._target_version == 10 // 3
+
+
 def test_unknown_prior_torso_is_a_clear_error():
     from pebl.errors import PeblError
 

@@ -24,6 +24,14 @@ once, since all actions share the torso and the heads' hidden layers), so the lo
 alone cannot tell them apart; the filter removes them, and the lower bound chooses among the
 rest. The learning target stays the ensemble's lower bound.
 
+``cache_target`` (off by default): the target network changes only at its hard updates, so
+its values at the data set's s' are constants in between. With it, they are computed for the
+whole attached data set after each target update (chunks of 4096 states, under the same speed
+options) and gathered per batch, instead of a target forward pass on every batch: the same
+function, one forward pass of the data set per ``target_update_every`` steps (50 000 states per
+1 000 steps on MinAtar against 256 000) in place of one per step. Rounding may differ in the
+last bits (another batch size).
+
 ``prior_torso``: "shared" (default, the reference code) lets the priors read the trainable
 torso's features; "frozen" gives them their own frozen torso (a named variant,
 docs/method.md). Then each prior is a constant of the observation: its values on the data
@@ -49,7 +57,7 @@ from pebl.algos.base import (
     huber,
     masked_ensemble_loss,
 )
-from pebl.data import Batch
+from pebl.data import Batch, Transitions
 from pebl.errors import PeblError
 from pebl.nets.ensemble import ensemble_mean_std
 from pebl.nets.qnets import EnsembleQNetwork
@@ -79,6 +87,7 @@ class PeblDDQNConfig:
     prior_torso: str = "shared"  # or "frozen": the priors' own frozen torso (see above)
     support_threshold: float = 0.0  # tau of the support filter; 0: no filter (see above)
     imitation_regulariser: float = 0.01  # the filter's imitation loss: lambda * mean(logit^2)
+    cache_target: bool = False  # the target net's values at the data's s' as a table (above)
 
 
 @dataclass(frozen=True)
@@ -146,6 +155,8 @@ class PeblDDQN(Algorithm):
         self.log_c_pi = c_pi.log().requires_grad_(cfg.auto_c_pi)
         self.c_pi_opt = adam([self.log_c_pi], lr=cfg.c_pi_learning_rate)
         self.updates = torch.zeros((), dtype=torch.long)
+        self._target_table: Tensor | None = None  # cache_target: [H, N, A] at the data's s'
+        self._target_version: int | None = None  # the target update the table belongs to
         self.checkpointed = {
             "q": self.q,
             "q_target": self.q_target,
@@ -172,14 +183,19 @@ class PeblDDQN(Algorithm):
 
     @torch.no_grad()
     def next_state_values(
-        self, next_obs: Tensor, c_pi: Tensor, prior_next: Tensor | None = None
+        self,
+        next_obs: Tensor,
+        c_pi: Tensor,
+        prior_next: Tensor | None = None,
+        target_next: Tensor | None = None,
     ) -> Tensor:
         """Target heads' values ``[H, B]`` at ``a* = argmax_a [mu - C_pi sigma]`` (online net).
         ``prior_next``: the frozen priors' values at s' (the target net's priors are the same
-        constants), when known."""
+        constants), when known; ``target_next``: the target net's values ``[H, B, A]`` at s',
+        when known (``cache_target``)."""
         next_online, next_logits = self.q.values_and_logits(next_obs, prior_next)
         next_action = self.pessimistic(next_online, c_pi, next_logits).argmax(-1)
-        next_q = self.q_target(next_obs, prior_next)  # [H, B, A]
+        next_q = self.q_target(next_obs, prior_next) if target_next is None else target_next
         idx = next_action.view(1, -1, 1).expand(next_q.shape[0], -1, 1)
         return next_q.gather(2, idx).squeeze(2)
 
@@ -200,12 +216,47 @@ class PeblDDQN(Algorithm):
         c_pi: Tensor,
         prior: Tensor | None = None,
         prior_next: Tensor | None = None,
+        target_next: Tensor | None = None,
     ) -> tuple[Tensor, Tensor | None, Tensor]:
         """Every network evaluation of one step (compilable): Q(s, .) ``[H, B, A]`` and the
         imitation logits at s (None without the support filter) with their graph, and the
         target heads' values at s' ``[H, B]`` without."""
         q_all, logits = self.q.values_and_logits(obs, prior)
-        return q_all, logits, self.next_state_values(next_obs, c_pi, prior_next)
+        return q_all, logits, self.next_state_values(next_obs, c_pi, prior_next, target_next)
+
+    def target_values(self, next_obs: Tensor, prior_next: Tensor | None) -> Tensor:
+        """The target network's values ``[H, B, A]`` (compilable: one chunk of the table)."""
+        return self.q_target(next_obs, prior_next)
+
+    @torch.no_grad()
+    def cached_target(self, index: Tensor | None) -> Tensor | None:
+        """The target net's values at the batch's s' ``[H, B, A]``, gathered from a table of
+        the attached data set that is rebuilt after every target update (``cache_target``);
+        None where not cached (off, no data attached, hand-made batch)."""
+        if not self.config.cache_target or index is None or self._data is None:
+            return None
+        # the target was last copied from the online net after update number version * T
+        version = int(self.updates) // self.config.target_update_every
+        if self._target_version != version:
+            self._target_table = None  # free the old table before building the new one
+            _, prior_next = self.cached_priors(torch.arange(len(self._data)))
+            chunks = []
+            for start in range(0, len(self._data), 4096):
+                rows = slice(start, start + 4096)
+                next_obs = self._data.next_observations[rows].to(self.device)
+                prior = None if prior_next is None else prior_next[:, rows]
+                chunks.append(self.fast(self.target_values)(next_obs, prior))
+            self._target_table, self._target_version = torch.cat(chunks, dim=1), version
+        assert self._target_table is not None
+        return self._target_table[:, index]
+
+    def attach_data(self, data: Transitions) -> None:
+        super().attach_data(data)
+        self._target_table = self._target_version = None
+
+    def load_state_dict(self, state: dict) -> None:
+        super().load_state_dict(state)
+        self._target_table = self._target_version = None  # another target network
 
     @torch.no_grad()
     def cached_priors(self, index: Tensor | None) -> tuple[Tensor | None, Tensor | None]:
@@ -231,8 +282,9 @@ class PeblDDQN(Algorithm):
     def update(self, batch: Batch) -> dict[str, Tensor]:
         cfg = self.config
         prior, prior_next = self.cached_priors(batch.index)
+        target_next = self.cached_target(batch.index)
         q_all, logits, next_q = self.fast(self.forward_terms)(
-            batch.obs, batch.next_obs, self.c_pi, prior, prior_next
+            batch.obs, batch.next_obs, self.c_pi, prior, prior_next, target_next
         )
         y = self.target_from(batch.reward, batch.terminal, next_q)
         idx = batch.action.view(1, -1, 1).expand(q_all.shape[0], -1, 1)
