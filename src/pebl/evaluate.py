@@ -18,8 +18,60 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
+from torch import Tensor
 
 from pebl.algos.base import Algorithm
+
+
+class EpisodeSlots:
+    """``episodes`` episodes run over a few environments in lockstep: episode ``i`` is reset
+    with seed ``seed + i`` on whichever environment frees up first, so what an episode sees
+    does not depend on how many environments there are. ``on_start(slot, episode)`` is called
+    as each episode starts (the caller's per-episode state); the shared loop of
+    :func:`evaluate` and ``pebl.ope.rollout_returns``."""
+
+    def __init__(
+        self,
+        make_env: Callable[[], gym.Env],
+        episodes: int,
+        num_envs: int,
+        seed: int,
+        on_start: Callable[[int, int], None] | None = None,
+    ) -> None:
+        self.envs = [make_env() for _ in range(min(num_envs, episodes))]
+        self.episodes, self.seed, self.on_start = episodes, seed, on_start
+        self.episode: list[int | None] = [None] * len(self.envs)  # each slot's episode
+        self.obs: list[Any] = [None] * len(self.envs)  # each slot's observation
+        self.next_episode = 0
+        for slot in range(len(self.envs)):
+            self.start(slot)
+
+    def start(self, slot: int) -> None:
+        """Start the next episode on ``slot``, or leave it empty when none is left."""
+        if self.next_episode >= self.episodes:
+            self.episode[slot] = None
+            return
+        self.episode[slot] = ep = self.next_episode
+        self.obs[slot], _ = self.envs[slot].reset(seed=self.seed + ep)
+        self.next_episode += 1
+        if self.on_start is not None:
+            self.on_start(slot, ep)
+
+    def live(self) -> list[tuple[int, int]]:
+        """(slot, episode) of every slot with an episode running."""
+        return [(s, e) for s, e in enumerate(self.episode) if e is not None]
+
+    def observations(self, live: list[tuple[int, int]]) -> Tensor:
+        return torch.as_tensor(np.stack([self.obs[s] for s, _ in live]))
+
+    def step(self, slot: int, action: Any) -> tuple[float, bool, bool]:
+        """Step ``slot``'s environment: (reward, terminated, truncated)."""
+        self.obs[slot], reward, term, trunc, _ = self.envs[slot].step(action)
+        return float(reward), bool(term), bool(trunc)
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
 
 
 @dataclass
@@ -65,34 +117,21 @@ def evaluate(
 ) -> EvalResult:
     """Run ``episodes`` deterministic-policy episodes; see the module docstring."""
     algo.train_mode(False)
-    envs = [make_env() for _ in range(min(num_envs, episodes))]
     device = algo.device
     res = EvalResult([0.0] * episodes, [0] * episodes, [0.0] * episodes, [False] * episodes)
     want_values = True
     value_mean = [0.0] * episodes
     value_lower: list[float | None] = [None] * episodes
-    next_episode = 0
-    slot_episode: list[int | None] = [None] * len(envs)
-    obs: list[Any] = [None] * len(envs)  # the environments' observations, set by start()
-    discount = [1.0] * len(envs)
-    first_step = [False] * len(envs)
+    slots_n = min(num_envs, episodes)
+    discount = [1.0] * slots_n
+    first_step = [False] * slots_n
 
-    def start(slot: int) -> None:
-        nonlocal next_episode
-        if next_episode >= episodes:
-            slot_episode[slot] = None
-            return
-        slot_episode[slot] = next_episode
-        obs[slot], _ = envs[slot].reset(seed=seed + next_episode)
+    def on_start(slot: int, episode: int) -> None:
         discount[slot], first_step[slot] = 1.0, True
-        next_episode += 1
 
-    for s in range(len(envs)):
-        start(s)
-    while any(e is not None for e in slot_episode):
-        # (slot, episode) of the slots still running
-        live = [(s, e) for s, e in enumerate(slot_episode) if e is not None]
-        batch = torch.as_tensor(np.stack([obs[s] for s, _ in live])).to(device)
+    slots = EpisodeSlots(make_env, episodes, num_envs, seed, on_start)
+    while live := slots.live():
+        batch = slots.observations(live).to(device)
         with torch.no_grad():
             actions = algo.act(batch, deterministic=True)
             firsts = [i for i, (s, _) in enumerate(live) if first_step[s]]
@@ -110,16 +149,15 @@ def evaluate(
         actions_np = actions.cpu().numpy()
         for i, (s, ep) in enumerate(live):
             first_step[s] = False
-            obs[s], reward, term, trunc, _ = envs[s].step(actions_np[i])
-            res.returns[ep] += float(reward)
-            res.discounted_returns[ep] += discount[s] * float(reward)
+            reward, term, trunc = slots.step(s, actions_np[i])
+            res.returns[ep] += reward
+            res.discounted_returns[ep] += discount[s] * reward
             res.lengths[ep] += 1
             discount[s] *= gamma
             if term or trunc:
-                res.truncated[ep] = bool(trunc and not term)
-                start(s)
-    for env in envs:
-        env.close()
+                res.truncated[ep] = trunc and not term
+                slots.start(s)
+    slots.close()
     if want_values:
         res.value_mean = value_mean
         lowers = [v for v in value_lower if v is not None]

@@ -736,49 +736,35 @@ def rollout_returns(
     and horizon 1000). Discrete targets only take their actions from ``probs``'s definition:
     with probability epsilon a uniform action, else the greedy one (both draws every step, as
     pebl.collect.epsilon_greedy does); continuous targets act deterministically."""
-    envs = [make_env() for _ in range(min(num_envs, episodes))]
+    from pebl.evaluate import EpisodeSlots
+
     returns = np.zeros(episodes)
-    slot_ep: list[int | None] = [None] * len(envs)
-    obs: list[Any] = [None] * len(envs)
-    discount = [1.0] * len(envs)
-    steps = [0] * len(envs)
-    rngs: list[np.random.Generator | None] = [None] * len(envs)
-    next_ep = 0
+    slots_n = min(num_envs, episodes)
+    discount = [1.0] * slots_n
+    steps = [0] * slots_n
+    rngs: list[np.random.Generator | None] = [None] * slots_n
 
-    def start(slot: int) -> None:
-        nonlocal next_ep
-        if next_ep >= episodes:
-            slot_ep[slot] = None
-            return
-        slot_ep[slot] = next_ep
-        obs[slot], _ = envs[slot].reset(seed=seed + next_ep)
-        rngs[slot] = np.random.default_rng([int(seed) & 0xFFFFFFFF, next_ep])
+    def on_start(slot: int, episode: int) -> None:
+        rngs[slot] = np.random.default_rng([int(seed) & 0xFFFFFFFF, episode])
         discount[slot], steps[slot] = 1.0, 0
-        next_ep += 1
 
-    for s in range(len(envs)):
-        start(s)
-    while any(e is not None for e in slot_ep):
-        live = [s for s, e in enumerate(slot_ep) if e is not None]
-        batch = torch.as_tensor(np.stack([obs[s] for s in live]))
-        greedy = target.actions(batch).numpy()
-        for i, s in enumerate(live):
+    slots = EpisodeSlots(make_env, episodes, num_envs, seed, on_start)
+    while live := slots.live():
+        greedy = target.actions(slots.observations(live)).numpy()
+        for i, (s, ep) in enumerate(live):
             action = greedy[i]
             if target.discrete:
                 rng = rngs[s]
                 assert rng is not None
                 u, random_action = rng.random(), int(rng.integers(target.n_actions))
                 action = random_action if u < target.epsilon else int(action)
-            obs[s], reward, term, trunc, _ = envs[s].step(action)
-            ep = slot_ep[s]
-            assert ep is not None
-            returns[ep] += discount[s] * float(reward)
+            reward, term, trunc = slots.step(s, action)
+            returns[ep] += discount[s] * reward
             discount[s] *= gamma
             steps[s] += 1
             if term or trunc or steps[s] >= horizon:
-                start(s)
-    for env in envs:
-        env.close()
+                slots.start(s)
+    slots.close()
     return returns
 
 
