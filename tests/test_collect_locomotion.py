@@ -333,3 +333,30 @@ def test_make_data_summary_sets_the_data_beside_d4rls_average(tmp_path):
     table = (record.parent / "summary.md").read_text()
     row = next(line for line in table.splitlines() if line.startswith("| hopper-random"))
     assert f"{r['episode_return_mean']:.1f}" in row and "18.4" in row
+
+
+def test_medium_replay_regenerates_from_the_committed_log_prefix(tmp_path):
+    """medium_replay.npz (the log's prefix to the medium step, the seeds and the logged
+    returns) regenerates medium-replay without the run's whole action log, checked against
+    the returns training logged."""
+    from pebl.collect.locomotion import generate_locomotion
+    from pebl.collect.sac_online import save_policy, write_medium_replay_log
+    from pebl.nets.policies import SquashedGaussianActor
+
+    train_online_sac(TINY, tmp_path, progress=False)
+    actor = SquashedGaussianActor(11, 3, (16, 16), "relu")
+    save_policy(tmp_path / "medium.pt", actor.state_dict(), TINY, {"step": 600})
+    (tmp_path / "medium.json").write_text(json.dumps({"step": 600}))
+    full = generate_locomotion("hopper-medium-replay", 0, tmp_path, progress=False)
+    log = write_medium_replay_log(tmp_path)
+    (tmp_path / "trajectory.npz").unlink()
+    again = generate_locomotion("hopper-medium-replay", 0, tmp_path, progress=False)
+    assert torch.equal(full.observations, again.observations)
+    assert torch.equal(full.actions, again.actions) and torch.equal(full.rewards, again.rewards)
+    with np.load(log) as saved:
+        arrays = dict(saved)
+    assert len(arrays["actions"]) == 600
+    arrays["episode_returns"] = arrays["episode_returns"] + 1.0  # another build's dynamics
+    np.savez(log, **arrays)
+    with pytest.raises(PeblError, match="do not score what training logged"):
+        generate_locomotion("hopper-medium-replay", 0, tmp_path, progress=False)

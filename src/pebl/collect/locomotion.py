@@ -135,15 +135,27 @@ def episode_returns(rewards: np.ndarray, ends: np.ndarray) -> np.ndarray:
 
 
 def medium_replay(run_dir: Path, task: str, medium_step: int) -> dict[str, np.ndarray]:
-    """The SAC run's first ``medium_step`` transitions, replayed from its action log; the
-    incomplete last episode is dropped."""
+    """The SAC run's first ``medium_step`` transitions, replayed from its action log
+    (``medium_replay.npz``, the committed prefix, else the run's whole ``trajectory.npz``); the
+    incomplete last episode is dropped. With the run's logged episode returns (in
+    ``medium_replay.npz``) every replayed episode must score what training did, or the replay
+    is refused (another MuJoCo build, a damaged log)."""
     from pebl.collect.sac_online import ReplayBuffer, replay_trajectory
 
-    log_path = run_dir / "trajectory.npz"
+    log_path = run_dir / "medium_replay.npz"
     if not log_path.is_file():
-        raise PeblError(f"{log_path}: no action log of the SAC run (medium-replay needs it)")
-    with np.load(log_path) as log:
-        actions, seeds = log["actions"], log["seeds"]
+        log_path = run_dir / "trajectory.npz"
+    if not log_path.is_file():
+        raise PeblError(
+            f"{run_dir}: no medium_replay.npz or trajectory.npz (the SAC run's action log, "
+            "which medium-replay is replayed from)"
+        )
+    try:
+        with np.load(log_path, allow_pickle=False) as log:
+            actions, seeds = log["actions"], log["seeds"]
+            logged = log["episode_returns"] if "episode_returns" in log.files else None
+    except (KeyError, OSError, ValueError, EOFError) as exc:
+        raise PeblError(f"{log_path}: not an action log ({str(exc)[:120]})") from None
     if len(actions) < medium_step:
         raise PeblError(
             f"{log_path}: {len(actions)} logged steps, fewer than the medium "
@@ -152,7 +164,15 @@ def medium_replay(run_dir: Path, task: str, medium_step: int) -> dict[str, np.nd
     env = make_locomotion(task)
     obs_dim, act_dim = locomotion_dims(env)
     buffer = ReplayBuffer(medium_step, obs_dim, act_dim)
-    replay_trajectory(task, actions[:medium_step], seeds, buffer)
+    try:
+        _, returns = replay_trajectory(task, actions[:medium_step], seeds, buffer)
+    except IndexError:
+        raise PeblError(f"{log_path}: fewer episode seeds than the logged episodes") from None
+    if logged is not None and not np.array_equal(returns, logged[: len(returns)]):
+        raise PeblError(
+            f"{log_path}: the replayed episodes do not score what training logged; another "
+            "MuJoCo build or a damaged log"
+        )
     ends = (buffer.terminals + buffer.timeouts).numpy() > 0
     keep = int(np.flatnonzero(ends)[-1]) + 1 if ends.any() else 0
     return {
@@ -169,7 +189,7 @@ def generate_locomotion(
     name: str, seed: int, policy_dir: str | Path, size: int = DEFAULT_SIZE, progress: bool = True
 ) -> Transitions:
     """The data set ``mujoco:<name>`` from the policies in ``policy_dir`` (``expert.pt``,
-    ``medium.pt``; medium-replay: the run's ``trajectory.npz``)."""
+    ``medium.pt``; medium-replay: the run's action log, ``medium_replay.npz``)."""
     import gymnasium
     import mujoco
 

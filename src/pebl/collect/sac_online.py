@@ -527,7 +527,9 @@ def select_expert(run_dir: Path, cfg: OnlineSACConfig, progress: bool = True) ->
             "candidates": rows,
         },
     )
-    select_medium(run_dir, expert_return=best["return_mean"])
+    medium = select_medium(run_dir, expert_return=best["return_mean"])
+    if medium is not None:
+        write_medium_replay_log(run_dir)
     with atomic_path(run_dir / "expert.pt") as tmp:
         shutil.copyfile(run_dir / best["file"], tmp)
     return run_dir / "expert.pt"
@@ -579,3 +581,30 @@ def select_medium(
         },
     )
     return run_dir / "medium.pt"
+
+
+def write_medium_replay_log(run_dir: str | Path) -> Path:
+    """``medium_replay.npz``: the action log's prefix up to the medium snapshot's step, every
+    episode's reset seed and the run's logged episode returns: what regenerating medium-replay
+    needs, small enough to commit (the whole log, ``trajectory.npz``, stays local). The
+    returns let the replay check itself: its complete episodes must score what training did."""
+    run_dir = Path(run_dir)
+    try:
+        medium_step = int(json.loads((run_dir / "medium.json").read_text())["step"])
+    except (OSError, KeyError, TypeError, ValueError) as exc:
+        raise PeblError(f"{run_dir / 'medium.json'}: no medium snapshot step ({exc})") from None
+    state = load_torch(run_dir / "state.pt")
+    returns = _json_list(state, "episode_returns_json", run_dir / "state.pt")
+    with np.load(run_dir / "trajectory.npz", allow_pickle=False) as log:
+        actions, seeds = log["actions"], log["seeds"]
+    if len(actions) < medium_step:
+        raise PeblError(f"{run_dir}: the action log ends before the medium step {medium_step}")
+    out = run_dir / "medium_replay.npz"
+    with atomic_path(out) as tmp, tmp.open("wb") as f:
+        np.savez_compressed(
+            f,
+            actions=actions[:medium_step],
+            seeds=seeds,
+            episode_returns=np.asarray(returns, dtype=np.float64),
+        )
+    return out
