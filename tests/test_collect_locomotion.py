@@ -293,16 +293,20 @@ def test_make_data_cli_refuses_bad_names_and_paths(tmp_path, capsys):
 
 def test_the_expert_is_the_best_late_candidate_re_evaluated(tmp_path, monkeypatch):
     """Every actor evaluated from CANDIDATES_FROM on is kept; the expert is the one with the
-    best mean over fresh episodes, and the medium target is a third of that return."""
+    best mean over fresh episodes; the medium comes from the earlier snapshots, nearest a third
+    of the expert's return; without any candidate the choice is a one-line error."""
+    from dataclasses import replace
+
     from pebl.collect.locomotion import load_actor
 
-    monkeypatch.setattr(sac_online, "CANDIDATES_FROM", 0.3)
+    monkeypatch.setattr(sac_online, "CANDIDATES_FROM", 0.5)
     monkeypatch.setattr(sac_online, "SELECT_EPISODES", 3)
-    expert = train_online_sac(TINY, tmp_path, progress=False)
+    cfg = replace(TINY, snapshot_window=(0.0, 1.0))  # every evaluation a medium candidate
+    expert = train_online_sac(cfg, tmp_path, progress=False)
     report = json.loads((tmp_path / "expert.json").read_text())
     steps = [row["step"] for row in report["candidates"]]
-    assert steps == [300, 600, 900]  # the final actor is the last candidate
-    assert all((tmp_path / row["file"]).is_file() for row in report["candidates"])
+    assert steps == [600, 900]  # from 450 on; the final actor is the last candidate
+    assert report["evaluated_without_a_saved_actor"] == []
     best = max(report["candidates"], key=lambda r: r["return_mean"])
     assert report["chosen"] == best
     assert expert.read_bytes() == (tmp_path / best["file"]).read_bytes()
@@ -311,8 +315,14 @@ def test_the_expert_is_the_best_late_candidate_re_evaluated(tmp_path, monkeypatc
     again = sac_online.evaluate_policy(actor, "hopper", 3, seed=sac_online.SELECT_SEED)
     assert float(np.mean(again)) == pytest.approx(best["return_mean"])
     medium = json.loads((tmp_path / "medium.json").read_text())
+    assert medium["step"] == 300  # the only snapshot before the expert's candidates
     assert medium["expert_return"] == best["return_mean"]
     assert medium["target_return"] == pytest.approx(best["return_mean"] / 3)
+    assert (tmp_path / "medium_replay.npz").is_file()
+    for p in [*(tmp_path / "snapshots").glob("step*.pt"), tmp_path / "final.pt"]:
+        p.unlink()
+    with pytest.raises(PeblError, match="no actor from step 450 on"):
+        sac_online.select_expert(tmp_path, cfg, progress=False)
 
 
 def test_make_data_summary_sets_the_data_beside_d4rls_average(tmp_path):

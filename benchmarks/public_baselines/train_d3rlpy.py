@@ -12,10 +12,11 @@ Each algorithm runs with d3rlpy's own defaults (``CQLConfig()`` etc., printed in
 ``settings.json``), so the check compares pebl against the library as a user gets it.
 
 Resumable: every ``--checkpoint-every`` steps (default 1 000) the networks and optimizers
-(d3rlpy's ``save_model``), the step count and the numpy and torch random states are written to
-``--out`` (``checkpoint.d3``, ``progress.npz``, atomically); rerunning the same command resumes
-from there, so a killed run loses at most that many steps. A resumed run draws the same batches
-as one never stopped. The mean losses of each chunk go to ``losses.csv``. The
+(d3rlpy's ``save_model``, ``checkpoint-<step>.d3``), then the step count, the run's arguments
+and the numpy and torch random states (``progress.npz``, replaced last) are written to
+``--out``; rerunning the same command resumes from there, so a killed run loses at most that
+many steps, and a directory holding another run's checkpoint is refused. A resumed run draws
+the same batches as one never stopped. The mean losses of each chunk go to ``losses.csv``. The
 trained policy is saved as TorchScript (``policy.pt``: observation -> deterministic action);
 ``evaluate_d3rlpy.py`` (in pebl's environment) evaluates it on pebl's environment with pebl's
 evaluation seeds and writes the result file. Nothing here is part of the pebl package.
@@ -56,18 +57,21 @@ def load(path: str) -> d3rlpy.dataset.MDPDataset:
     return d3rlpy.dataset.MDPDataset(obs, actions, rewards, terminals, timeouts=timeouts)
 
 
-def save_progress(out: Path, algo, step: int, wall: float) -> None:
-    """The checkpoint: networks + optimizers, then the counters and random states (last: a
-    kill between the two leaves the previous, consistent pair, checked by step)."""
-    tmp = out / "checkpoint.d3.tmp"
-    algo.save_model(str(tmp))
-    os.replace(tmp, out / "checkpoint.d3")
+def save_progress(out: Path, algo, step: int, wall: float, run: dict) -> None:
+    """The checkpoint: networks + optimizers to ``checkpoint-<step>.d3``, then
+    ``progress.npz`` (the step, that file's name, the run's arguments, the random states),
+    replaced last: a kill at any point leaves a consistent pair. Older model files go last."""
+    model = out / f"checkpoint-{step}.d3"
+    algo.save_model(str(out / f"{model.name}.tmp"))
+    os.replace(out / f"{model.name}.tmp", model)
     kind, keys, pos, has_gauss, cached = np.random.get_state()
     with open(out / "progress.npz.tmp", "wb") as f:
         np.savez(
             f,
             step=step,
             wall=wall,
+            model=model.name,
+            run=json.dumps(run, sort_keys=True),
             np_keys=keys,
             np_pos=pos,
             np_has_gauss=has_gauss,
@@ -75,14 +79,20 @@ def save_progress(out: Path, algo, step: int, wall: float) -> None:
             torch_rng=torch.get_rng_state().numpy(),
         )
     os.replace(out / "progress.npz.tmp", out / "progress.npz")
+    for old in out.glob("checkpoint-*.d3"):
+        if old != model:
+            old.unlink()
 
 
-def load_progress(out: Path, algo) -> tuple[int, float]:
+def load_progress(out: Path, algo, run: dict) -> tuple[int, float]:
     """Restore a checkpoint written by :func:`save_progress`; (0, 0.0) if there is none."""
     if not (out / "progress.npz").exists():
         return 0, 0.0
     with np.load(out / "progress.npz") as p:
-        algo.load_model(str(out / "checkpoint.d3"))
+        stored = json.loads(str(p["run"]))
+        if stored != run:
+            raise SystemExit(f"{out}: holds another run ({stored}); use another --out")
+        algo.load_model(str(out / str(p["model"])))
         np.random.set_state(
             (
                 "MT19937",
@@ -98,6 +108,20 @@ def load_progress(out: Path, algo) -> tuple[int, float]:
     return step, wall
 
 
+def keep_losses_to(path: Path, step: int) -> None:
+    """Drop the rows of ``losses.csv`` past ``step`` (a chunk that will be redone), atomically."""
+    if not path.exists():
+        return
+    with path.open() as f:
+        rows = [r for r in csv.DictReader(f) if int(r["step"]) <= step]
+    with open(f"{path}.tmp", "w", newline="") as f:
+        if rows:
+            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+    os.replace(f"{path}.tmp", path)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--dataset", required=True)
@@ -111,7 +135,13 @@ def main() -> None:
         p.error("--steps and --checkpoint-every must be > 0")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    run = {"algo": args.algo, "dataset": args.dataset, "steps": args.steps, "seed": args.seed}
     if (out / "policy.pt").exists() and (out / "settings.json").exists():
+        settings = json.loads((out / "settings.json").read_text())
+        done = {k: settings.get(k) for k in ("algo", "dataset", "seed")}
+        done["steps"] = settings.get("gradient_steps")
+        if done != run:
+            raise SystemExit(f"{out}: holds another finished run ({done}); use another --out")
         print(f"{out}: finished")
         return
     d3rlpy.seed(args.seed)
@@ -120,16 +150,9 @@ def main() -> None:
     config = CONFIGS[args.algo]()
     algo = config.create(device="cpu:0")
     algo.build_with_dataset(dataset)
-    done, wall_before = load_progress(out, algo)
+    done, wall_before = load_progress(out, algo, {k: run[k] for k in ("algo", "dataset", "seed")})
     losses_path = out / "losses.csv"
-    if losses_path.exists():  # rows past the checkpoint belong to a chunk that will be redone
-        with losses_path.open() as f:
-            rows = [r for r in csv.DictReader(f) if int(r["step"]) <= done]
-        with losses_path.open("w", newline="") as f:
-            if rows:
-                writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-                writer.writeheader()
-                writer.writerows(rows)
+    keep_losses_to(losses_path, done)
     start = time.time()
     while done < args.steps:
         chunk = min(args.checkpoint_every, args.steps - done)
@@ -151,10 +174,17 @@ def main() -> None:
             if new_file:
                 writer.writeheader()
             writer.writerow(row)
-        save_progress(out, algo, done, wall_before + time.time() - start)
+        save_progress(
+            out,
+            algo,
+            done,
+            wall_before + time.time() - start,
+            {k: run[k] for k in ("algo", "dataset", "seed")},
+        )
     wall = wall_before + time.time() - start
-    algo.save_policy(str(out / "policy.pt"))
-    (out / "settings.json").write_text(
+    algo.save_policy(str(out / "policy.tmp.pt"))  # the suffix tells d3rlpy: TorchScript
+    os.replace(out / "policy.tmp.pt", out / "policy.pt")
+    (out / "settings.json.tmp").write_text(
         json.dumps(
             {
                 "library": "d3rlpy",
@@ -173,6 +203,7 @@ def main() -> None:
         )
         + "\n"
     )
+    os.replace(out / "settings.json.tmp", out / "settings.json")  # last: marks it finished
 
 
 if __name__ == "__main__":

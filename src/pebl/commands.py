@@ -50,7 +50,7 @@ def make_data_arguments(p: argparse.ArgumentParser) -> None:
         "--policy-dir",
         default=None,
         help="locomotion: the SAC run's directory with expert.pt, medium.pt and "
-        "trajectory.npz (default: results/locomotion/experts/<task>)",
+        "medium_replay.npz (default: results/locomotion/experts/<task>)",
     )
     p.add_argument("--out", required=True, help="output HDF5 file")
     p.add_argument(
@@ -329,7 +329,7 @@ def train_expert_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--compile",
         action="store_true",
-        help="locomotion: torch.compile SAC's update maths (~1.5x here; float reassociation, "
+        help="locomotion: torch.compile SAC's update maths (~1.16x here; float reassociation, "
         "so a run resumed with another setting continues with other rounding)",
     )
     p.add_argument(

@@ -4,9 +4,10 @@ Ids ``mujoco:<task>-<kind>``, task in halfcheetah / hopper / walker2d, kind:
 
 * ``random``: a randomly initialised SAC actor (seeded), actions sampled from it;
 * ``medium``: the medium policy (a snapshot at about a third of the expert's return), sampled;
-* ``expert``: the fully trained policy, sampled;
+* ``expert``: the chosen expert (the best of the run's late actors), sampled;
 * ``medium-replay``: the SAC run's own transitions up to the medium snapshot, replayed from its
-  committed action log (``trajectory.npz``) in collection order, incomplete last episode dropped.
+  committed action-log prefix (``medium_replay.npz``; else the run's whole ``trajectory.npz``)
+  in collection order, incomplete last episode dropped.
 
 The sampled kinds roll 1M transitions (``size``) of complete episodes: episodes of at most 1000
 steps from ``num_envs`` environments in lockstep, each reset with a seed drawn from the data

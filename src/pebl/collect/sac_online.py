@@ -13,16 +13,19 @@ online configuration:
   on a batch drawn uniformly from everything collected so far (the buffer keeps every
   transition: 1M steps fit, and medium-replay needs them all);
 * every ``eval_every`` steps (10 000): the deterministic policy ``tanh(mean)`` is evaluated
-  over ``eval_episodes`` episodes (10) and its actor saved as a snapshot, so the medium
-  snapshot can be chosen once the expert's return is known.
+  over ``eval_episodes`` episodes (10); its actor is saved as a snapshot while its return is
+  inside ``snapshot_window`` (the medium candidates) and from ``CANDIDATES_FROM`` of the run on
+  (the expert's candidates), so both can be chosen once the run ends.
 
-Exact resume, from files small enough to commit: the run directory holds ``state.pt`` (networks,
-optimizers, random streams, counters, the learning curve: ~3 MB) and ``trajectory.npz``, the
-actions taken and each episode's reset seed (4 bytes per action dimension per step). Written at
+Exact resume: the run directory holds ``state.pt`` (networks, optimizers, random streams,
+counters, the learning curve: ~3 MB) and ``trajectory.npz``, the actions taken and each
+episode's reset seed (4 bytes per action dimension per step: 12-24 MB at 1M steps, run data
+kept with the run, not committed). Written at
 the first episode end after every ``checkpoint_every`` steps; on resume the buffer is rebuilt by
 replaying the logged actions through the environment (MuJoCo is deterministic: the replayed
 rewards must match the logged ones, or the resume is refused), so the run continues bit for bit
-as if never stopped. The same replay regenerates medium-replay from the committed log.
+as if never stopped. The same replay regenerates medium-replay, from ``medium_replay.npz``:
+the log's prefix up to the medium snapshot, written when the run ends, small enough to commit.
 ``history.json`` is the learning curve; ``metrics.csv`` the training metrics; ``snapshots/``
 the actors evaluated inside ``snapshot_window`` (fractions of D4RL's expert reference return),
 where the medium policy is chosen from, and every actor evaluated in the last
@@ -304,7 +307,7 @@ def train_online_sac(
     progress: bool = True,
     speed: SpeedOptions | None = None,
 ) -> Path:
-    """Train (or resume) online SAC; returns the path of the final policy file."""
+    """Train (or resume) online SAC; returns the path of the chosen expert (``expert.pt``)."""
     from pebl.envs.scores import reference_returns
 
     cfg.validate()
@@ -409,7 +412,8 @@ def train_online_sac(
 
     # the sum of the rewards in step order (float64): the replay's exactness check
     reward_sum = logged_reward_sum if step else 0.0
-    obs, ep_return, ended = reset(), 0.0, False
+    # (a run resumed at its last step, to choose its expert, starts no episode)
+    obs, ep_return, ended = (reset() if step < cfg.total_steps else None), 0.0, False
     next_checkpoint = (step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
     t0 = time.time()
     bar = tqdm(
@@ -497,24 +501,37 @@ def select_expert(run_dir: Path, cfg: OnlineSACConfig, progress: bool = True) ->
     from pebl.collect.locomotion import load_actor
 
     first = CANDIDATES_FROM * cfg.total_steps
-    candidates = [
-        p
+    candidates = {
+        int(p.stem[4:]): p
         for p in sorted((run_dir / "snapshots").glob("step*.pt"))
         if p.stem[4:].isdigit() and int(p.stem[4:]) >= first
-    ]
-    rows = []  # the last evaluation (step total_steps) is always among them
-    for path in tqdm(candidates, desc="choosing the expert", disable=not progress):
+    }
+    if cfg.total_steps not in candidates and (run_dir / "final.pt").is_file():
+        candidates[cfg.total_steps] = run_dir / "final.pt"  # a run begun by older code
+    if not candidates:
+        raise PeblError(f"{run_dir}: no actor from step {int(first)} on to choose the expert from")
+    try:
+        history = json.loads((run_dir / "history.json").read_text())
+        evaluated = {int(h["step"]) for h in history if int(h["step"]) >= first}
+    except (OSError, KeyError, TypeError, ValueError):
+        evaluated = set()
+    rows = []
+    for step, path in tqdm(
+        sorted(candidates.items()), desc="choosing the expert", disable=not progress
+    ):
         actor, _ = load_actor(path)
         returns = evaluate_policy(actor, cfg.task, SELECT_EPISODES, seed=SELECT_SEED)
         rows.append(
             {
                 "file": path.relative_to(run_dir).as_posix(),
-                "step": int(path.stem[4:]),
+                "step": step,
                 "return_mean": float(np.mean(returns)),
                 "return_std": float(np.std(returns)),
             }
         )
     best = max(rows, key=lambda r: (r["return_mean"], r["step"]))
+    # evaluations of the candidate range without a saved actor (made by code that kept none)
+    missing = sorted(evaluated - set(candidates))
     write_json(
         run_dir / "expert.json",
         {
@@ -525,9 +542,10 @@ def select_expert(run_dir: Path, cfg: OnlineSACConfig, progress: bool = True) ->
             ),
             "chosen": best,
             "candidates": rows,
+            "evaluated_without_a_saved_actor": missing,
         },
     )
-    medium = select_medium(run_dir, expert_return=best["return_mean"])
+    medium = select_medium(run_dir, expert_return=best["return_mean"], before_step=int(first))
     if medium is not None:
         write_medium_replay_log(run_dir)
     with atomic_path(run_dir / "expert.pt") as tmp:
@@ -536,11 +554,16 @@ def select_expert(run_dir: Path, cfg: OnlineSACConfig, progress: bool = True) ->
 
 
 def select_medium(
-    run_dir: str | Path, expert_return: float | None = None, fraction: float = 1 / 3
+    run_dir: str | Path,
+    *,
+    expert_return: float | None = None,
+    fraction: float = 1 / 3,
+    before_step: int | None = None,
 ) -> Path | None:
     """Copy the snapshot whose evaluated return is closest to ``fraction`` of
-    ``expert_return`` (default: the learning curve's last evaluation) to ``medium.pt``; None
-    if no snapshot was kept."""
+    ``expert_return`` (default: the learning curve's last evaluation) to ``medium.pt``, among
+    the snapshots before ``before_step`` (the expert's candidates are not medium policies);
+    None if no snapshot was kept."""
     import shutil
 
     run_dir = Path(run_dir)
@@ -562,7 +585,9 @@ def select_medium(
     snapshots = [
         p
         for p in sorted((run_dir / "snapshots").glob("step*.pt"))
-        if p.stem[4:].isdigit() and int(p.stem[4:]) in by_step
+        if p.stem[4:].isdigit()
+        and int(p.stem[4:]) in by_step
+        and (before_step is None or int(p.stem[4:]) < before_step)
     ]
     if not snapshots:
         return None

@@ -56,7 +56,7 @@ CACHE_TARGET = (("cache_target", "true"),)
 PROFILES = {
     # The thesis protocol (its §7.1): 75k steps, 3 seeds, 9 epsilons, 250 episodes. On 50 000
     # transitions PEBL DDQN reads its target network's values at s' from a table rebuilt at
-    # each target update (``cache_target``: the same function, 1.16-1.4x the updates/s here).
+    # each target update (``cache_target``: the same function, 1.12x compiled, 1.27x eager here).
     "thesis": Profile(75_000, (0, 1, 2), THESIS_EPSILONS, 250, overrides=CACHE_TARGET),
     # The thesis's 75k gradient steps on 5 epsilons and 2 seeds, 100 episodes: about a day of
     # this 2-core machine, see results/minatar/README.md.
