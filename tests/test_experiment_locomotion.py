@@ -33,7 +33,7 @@ def test_tiny_locomotion_grid_runs_resumes_and_aggregates(tmp_path):
         "--tasks",
         "hopper",
         "--algos",
-        "sac,bc_gaussian",
+        "sac,bc_gaussian,pebl_sac",
         "--policy-root",
         str(_policy_root(tmp_path)),
         "--data-dir",
@@ -46,8 +46,12 @@ def test_tiny_locomotion_grid_runs_resumes_and_aggregates(tmp_path):
     ]
     assert main(args) == 0
     runs = sorted((tmp_path / "results" / "runs").glob("*.json"))
-    assert [p.stem for p in runs] == ["hopper-expert_bc_gaussian_seed0", "hopper-expert_sac_seed0"]
-    sac = json.loads(runs[1].read_text())
+    assert [p.stem for p in runs] == [
+        "hopper-expert_bc_gaussian_seed0",
+        "hopper-expert_pebl_sac_seed0",
+        "hopper-expert_sac_seed0",
+    ]
+    sac = json.loads(runs[2].read_text())
     assert sac["env"] == "mujoco:hopper" and sac["kind"] == "expert"
     assert sac["normalized_score"] is not None and sac["gradient_steps"] == 40
     assert sac["overestimation"]["mean"] is not None  # the start-value check
@@ -55,8 +59,9 @@ def test_tiny_locomotion_grid_runs_resumes_and_aggregates(tmp_path):
     row = next(line for line in summary.splitlines() if line.startswith("| hopper-expert |"))
     assert "(0.7)" in row and "(109.0)" in row  # thesis Table 7.2's SAC and BC beside pebl's
     header = next(line for line in summary.splitlines() if line.startswith("| data set |"))
-    assert "PEBL" not in header and "EDAC" in header  # only the algorithms that ran
+    assert "BCQ" not in header and "EDAC" in header  # only the algorithms that ran
     assert (tmp_path / "results" / "curves.png").stat().st_size > 1000
+    assert (tmp_path / "results" / "pessimism.png").stat().st_size > 1000  # PEBL SAC's metrics
     before = {p: p.stat().st_mtime_ns for p in runs}
     assert main(args) == 0  # finished runs are skipped
     assert all(p.stat().st_mtime_ns == t for p, t in before.items())

@@ -198,7 +198,8 @@ def _cell(r: dict) -> tuple[str, str]:
 
 
 def aggregate(results: Path) -> dict:
-    """``summary.json``, ``summary.md`` (beside Table 7.2 and the anchors) and ``curves.png``."""
+    """``summary.json``, ``summary.md`` (beside Table 7.2 and the anchors), ``curves.png`` and,
+    where PEBL SAC ran, ``pessimism.png``."""
     from pebl.io import atomic_path, write_json
 
     rows = [json.loads(p.read_text()) for p in sorted((results / "runs").glob("*.json"))]
@@ -231,6 +232,7 @@ def aggregate(results: Path) -> dict:
     with atomic_path(results / "summary.md") as tmp:
         tmp.write_text(summary_table(summary))
     _curves(rows, results)
+    _pessimism(results)
     return {"cells": len(summary), "runs": len(rows)}
 
 
@@ -331,6 +333,79 @@ def _curves(rows: list[dict], results: Path) -> None:
         ax.axis("off")
     fig.tight_layout()
     with atomic_path(results / "curves.png") as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+
+
+def _pessimism(results: Path) -> None:
+    """``pessimism.png`` (where PEBL SAC ran): its training metrics per data set, mean over
+    seeds. Top: C_pi and sigma at the actor's actions over sigma at the data's; bottom: the
+    ensemble mean at the actor's actions minus at the data's, and its lower bound minus the
+    data's mean. What the expert-data failure is read from (thesis §7.3): a policy that leaves
+    the data where the spread does not grow shows sigma ratio ~1 and a rising value gap."""
+    import csv
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from pebl.io import atomic_path
+
+    panels: dict[str, list[dict[str, np.ndarray]]] = {}
+    for path in sorted((results / "metrics").glob("*_pebl_sac_seed*.csv")):
+        with path.open() as f:
+            rows = list(csv.DictReader(f))
+        needed = (
+            "step",
+            "c_pi",
+            "sigma_data",
+            "sigma_policy",
+            "q_data_mean",
+            "q_policy_mean",
+            "lower_policy_mean",
+        )
+        if not rows or any(k not in rows[0] for k in needed):
+            continue
+        cols = {k: np.array([float(r[k] or "nan") for r in rows]) for k in needed}
+        panels.setdefault(path.stem.split("_pebl_sac_seed")[0], []).append(cols)
+    if not panels:
+        return
+    names = sorted(panels)
+    fig, axes = plt.subplots(2, len(names), figsize=(4.6 * len(names), 6.4), squeeze=False)
+    for j, name in enumerate(names):
+        runs = panels[name]
+        n = min(len(r["step"]) for r in runs)
+
+        def mean(key: str) -> np.ndarray:
+            return np.mean([r[key][:n] for r in runs], axis=0)  # noqa: B023
+
+        steps = runs[0]["step"][:n]
+        top, bottom = axes[0, j], axes[1, j]
+        top.plot(steps, mean("c_pi"), color="C0", label="C_π")
+        top.plot(
+            steps, mean("sigma_policy") / mean("sigma_data"), color="C1", label="σ(π) / σ(data)"
+        )
+        top.axhline(1.0, color="grey", lw=0.6, ls=":")
+        top.set(title=f"{name} ({len(runs)} seed{'s' if len(runs) > 1 else ''})")
+        top.legend(fontsize=7)
+        gap = mean("q_policy_mean") - mean("q_data_mean")
+        bottom.plot(steps, gap, color="C2", label="μ(s, π) − μ(s, a_data)")
+        bottom.plot(
+            steps,
+            mean("lower_policy_mean") - mean("q_data_mean"),
+            color="C3",
+            label="(μ − C_π σ)(s, π) − μ(s, a_data)",
+        )
+        bottom.axhline(0.0, color="grey", lw=0.6, ls=":")
+        bottom.set(xlabel="gradient steps")
+        bottom.legend(fontsize=7)
+    axes[0, 0].set_ylabel("pessimism")
+    axes[1, 0].set_ylabel("value gap")
+    fig.suptitle("PEBL SAC during training: its pessimism at the actor's actions", fontsize=10)
+    fig.tight_layout()
+    with atomic_path(results / "pessimism.png") as tmp:
         fig.savefig(tmp, format="png", dpi=110)
     plt.close(fig)
 
