@@ -98,7 +98,10 @@ def test_ray_backend_gives_local_files_and_resumes_a_killed_task(tmp_path):
     deadline = time.time() + 600  # generous: Ray runs its workers niced, slow on a busy machine
     while not checkpoint.exists() and time.time() < deadline and proc.poll() is None:
         time.sleep(0.2)
-    assert checkpoint.exists(), "the Ray task never checkpointed"
+    if not checkpoint.exists():  # say why: the grid process's own last words, if it ended
+        proc.kill()
+        out = proc.communicate()[0].decode()[-2000:]
+        raise AssertionError(f"the Ray task never checkpointed (exit {proc.returncode}): {out}")
     workers = subprocess.run(
         ["pgrep", "-f", "^ray::_run_in_worker"], capture_output=True, text=True
     ).stdout.split()
