@@ -99,7 +99,7 @@ KEEP_FREED_MEMORY_ENV = "PEBL_KEEP_FREED_MEMORY"
 
 
 def keep_freed_memory() -> bool:
-    """Let glibc's malloc keep freed blocks below 256 MB for reuse instead of handing them back.
+    """Let glibc's malloc keep freed blocks below 32 MB for reuse instead of handing them back.
 
     An update allocates and frees tens of 4-8 MB tensors (activations, gradients). By default
     glibc serves such blocks with mmap and returns them with munmap, so every update faults
@@ -120,7 +120,10 @@ def keep_freed_memory() -> bool:
         return False
     try:
         libc = ctypes.CDLL("libc.so.6")
-        ok = libc.mallopt(_M_MMAP_THRESHOLD, 256 << 20) == 1
+        # 32 MB: glibc's own ceiling for its dynamic threshold. Higher (256 MB was tried), the
+        # heap serves 100 MB+ blocks too, and a loop of them (PEBL SAC's prior table over 1M
+        # transitions: 125 MB activations a chunk) grew the process past 20 GB: fragmentation.
+        ok = libc.mallopt(_M_MMAP_THRESHOLD, 32 << 20) == 1
         ok = libc.mallopt(_M_TRIM_THRESHOLD, 1 << 30) == 1 and ok
     except (OSError, AttributeError):
         return False
