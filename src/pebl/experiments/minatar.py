@@ -6,7 +6,8 @@ shared by all algorithms. Each run writes one result JSON (docs/results-layout.m
 ``results/minatar/<profile>/runs/`` and keeps its training metrics in ``metrics/`` beside it;
 rerunning the command skips finished runs and resumes a killed one. ``pebl plot minatar
 --profile P`` (also run at the end of the grid) aggregates them into a table and figures
-beside them (return and over-estimation vs epsilon, Q on data actions vs steps).
+beside them (return and over-estimation vs epsilon, Q on data actions vs steps) and, where the
+improved PEBL shares cells with the baselines, its acceptance test (``minatar_criteria``).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from typing import Any
 
 from pebl.errors import PeblError
 from pebl.experiments.grid import Grid, float_list, name_list, speed_label
+from pebl.experiments.minatar_criteria import write_criteria
 from pebl.experiments.stats import bootstrap_ci
 
 ALGOS = ("bc", "ddqn", "bcq", "cql_discrete", "pebl_ddqn")
@@ -220,7 +222,8 @@ def aggregate(results: Path) -> dict:
             tmp.write_text(label_table(summary))
     _figures(summary, results)
     _value_curves(rows, results)
-    return {"cells": len(summary), "runs": len(rows)}
+    judged = write_criteria(rows, results)
+    return {"cells": len(summary), "runs": len(rows), "criteria": judged}
 
 
 def label_table(summary: list[dict]) -> str:

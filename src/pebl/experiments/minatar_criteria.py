@@ -1,0 +1,238 @@
+"""The improved PEBL's acceptance test on a MinAtar grid, cell by cell (``criteria.md``).
+
+What must hold, per game and epsilon, mean over seeds (the MinAtar issue's item 3):
+
+* over-estimation of the ensemble mean at s0 <= 0;
+* return >= best of the baselines (BC, BCQ, DDQN, discrete CQL) - 5 % of that best's size.
+
+Every comparison uses the seeds that every compared learner has at that cell, so a cell with a
+seed missing for one baseline is not judged on a different seed set. Intervals are the
+percentile bootstrap over seeds of ``stats.bootstrap_ci`` (with two seeds: the two seeds'
+values); a comparison whose two intervals overlap is not settled by the seeds run, and the
+cell is listed for another seed.
+
+The variant was chosen on development cells (``DEV_EPSILONS`` at ``DEV_SEEDS``); the table is
+written three times: development cells only, the cells it was not chosen on (every other
+epsilon at every seed, and the development epsilons at the other seeds), and all seeds at
+every epsilon (the test as stated).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+from pebl.experiments.stats import bootstrap_ci
+
+IMPROVED = "pebl_ddqn_support"
+THESIS_PEBL = "pebl_ddqn"
+BASELINES = ("bc", "bcq", "ddqn", "cql_discrete")
+DEV_EPSILONS = (0.2, 0.8)
+DEV_SEEDS = (0,)
+TOLERANCE = 0.05  # of the best baseline's |return|
+
+
+def _by_label(rows: Iterable[dict]) -> dict[tuple[str, float, str], dict[int, dict]]:
+    from pebl.experiments.minatar import run_label
+
+    out: dict[tuple[str, float, str], dict[int, dict]] = {}
+    for r in rows:
+        key = (r["env"].partition(":")[2], float(r["dataset"]["epsilon"]), run_label(r))
+        out.setdefault(key, {})[int(r["seed"])] = r
+    return out
+
+
+def _ci(values: Sequence[float]) -> tuple[float, float, float]:
+    return bootstrap_ci(list(values))
+
+
+def judge_cell(
+    runs: dict[str, dict[int, dict]],
+    seeds: Iterable[int],
+    improved: str = IMPROVED,
+    baselines: Sequence[str] = BASELINES,
+    tolerance: float = TOLERANCE,
+) -> dict[str, Any] | None:
+    """One cell's verdict over the given seeds (those all compared learners have there), or
+    None when the improved learner or every baseline lacks them. ``runs``: label -> seed ->
+    result dict."""
+    present = [b for b in baselines if b in runs]
+    if improved not in runs or not present:
+        return None
+    common = set(seeds) & set(runs[improved])
+    for b in present:
+        common &= set(runs[b])
+    if not common:
+        return None
+    seeds_used = sorted(common)
+
+    def returns(label: str) -> list[float]:
+        return [float(runs[label][s]["return_mean"]) for s in seeds_used]
+
+    base = {b: _ci(returns(b)) for b in present}
+    best = max(present, key=lambda b: base[b][0])
+    best_mean, best_low, best_high = base[best]
+    ret, low, high = _ci(returns(improved))
+    over = _ci([float(runs[improved][s]["overestimation"]["mean"]) for s in seeds_used])
+    threshold = best_mean - tolerance * abs(best_mean)
+    entry: dict[str, Any] = {
+        "seeds": seeds_used,
+        "baselines": sorted(present),
+        "missing_baselines": sorted(set(baselines) - set(present)),
+        "return": [ret, low, high],
+        "best_baseline": best,
+        "best_return": [best_mean, best_low, best_high],
+        "threshold": threshold,
+        "gap": ret - best_mean,
+        "relative_gap": (ret - best_mean) / abs(best_mean) if best_mean else None,
+        "return_holds": ret >= threshold,
+        "overestimation": list(over),
+        "overestimation_holds": over[0] <= 0.0,
+        "overestimation_straddles_zero": len(seeds_used) > 1 and over[1] <= 0.0 <= over[2],
+        # an interval over one seed is a point: nothing to settle by seeds yet
+        "intervals_overlap": len(seeds_used) > 1 and low <= best_high and best_low <= high,
+        "baseline_returns": {b: base[b][0] for b in present},
+    }
+    thesis = runs.get(THESIS_PEBL, {})
+    if all(s in thesis for s in seeds_used):
+        entry["thesis_pebl_return"] = sum(
+            float(thesis[s]["return_mean"]) for s in seeds_used
+        ) / len(seeds_used)
+        entry["thesis_pebl_overestimation"] = sum(
+            float(thesis[s]["overestimation"]["mean"]) for s in seeds_used
+        ) / len(seeds_used)
+    return entry
+
+
+def criteria(rows: Sequence[dict]) -> dict[str, list[dict]]:
+    """The three tables: ``development``, ``held_out``, ``all_seeds``; each a list of cells
+    ``{game, epsilon, role, ...judge_cell}``, sorted by game and epsilon."""
+    by = _by_label(rows)
+    cells = sorted({(g, e) for g, e, _ in by})
+    out: dict[str, list[dict]] = {"development": [], "held_out": [], "all_seeds": []}
+    for game, eps in cells:
+        runs = {label: seeds for (g, e, label), seeds in by.items() if (g, e) == (game, eps)}
+        all_seeds = set().union(*runs.values())
+        dev = eps in DEV_EPSILONS
+        splits = {
+            "development": set(DEV_SEEDS) if dev else set(),
+            "held_out": all_seeds - set(DEV_SEEDS) if dev else all_seeds,
+            "all_seeds": all_seeds,
+        }
+        for table, seeds in splits.items():
+            verdict = judge_cell(runs, seeds) if seeds else None
+            if verdict is None:
+                continue
+            if table == "all_seeds" and dev:
+                role = "mixed" if set(verdict["seeds"]) - set(DEV_SEEDS) else "development"
+            else:
+                role = "development" if table == "development" else "held out"
+            out[table].append({"game": game, "epsilon": eps, "role": role, **verdict})
+    return out
+
+
+def _interval(v: Sequence[float]) -> str:
+    mean, low, high = v
+    return f"{mean:.2f}" if low == high else f"{mean:.2f} [{low:.2f}, {high:.2f}]"
+
+
+def _table(cells: list[dict]) -> list[str]:
+    lines = [
+        "| game | ε | seeds | role | improved PEBL | best baseline | gap | return ≥ best − 5 % | "
+        "over-est. | over-est. ≤ 0 | thesis PEBL (over-est.) |",
+        "|---|---:|---|---|---:|---|---:|:---:|---:|:---:|---:|",
+    ]
+    for c in cells:
+        rel = "" if c["relative_gap"] is None else f" ({100 * c['relative_gap']:+.0f} %)"
+        thesis = (
+            f"{c['thesis_pebl_return']:.2f} ({c['thesis_pebl_overestimation']:+.2f})"
+            if "thesis_pebl_return" in c
+            else "—"
+        )
+        missing = f"; no {', '.join(c['missing_baselines'])}" if c["missing_baselines"] else ""
+        lines.append(
+            f"| {c['game']} | {c['epsilon']:g} | {','.join(map(str, c['seeds']))} | {c['role']} | "
+            f"{_interval(c['return'])} | {c['best_baseline']} {_interval(c['best_return'])}"
+            f"{missing} | {c['gap']:+.2f}{rel} | {'yes' if c['return_holds'] else '**no**'}"
+            f"{' (overlap)' if c['intervals_overlap'] else ''} | "
+            f"{c['overestimation'][0]:+.2f} | {'yes' if c['overestimation_holds'] else '**no**'} "
+            f"| {thesis} |"
+        )
+    return lines
+
+
+def _tally(cells: list[dict]) -> str:
+    n = len(cells)
+    ret = sum(c["return_holds"] for c in cells)
+    over = sum(c["overestimation_holds"] for c in cells)
+    return f"{n} cells: return holds on {ret}, over-estimation ≤ 0 on {over}."
+
+
+def criteria_markdown(tables: dict[str, list[dict]], steps: Sequence[int]) -> str:
+    steps_text = "/".join(f"{s:,}".replace(",", " ") for s in steps) or "?"
+    lines = [
+        f"# The improved PEBL ({IMPROVED}) against item 3's test, {steps_text} gradient steps",
+        "",
+        "Written by `pebl plot minatar` (`src/pebl/experiments/minatar_criteria.py`). Per cell,",
+        "mean over the seeds every compared learner has there: the improved PEBL's return",
+        f"against the best of {', '.join(BASELINES)} minus {TOLERANCE:.0%} of its size, and the",
+        "over-estimation of its ensemble mean at s₀ (estimate − discounted return) against 0.",
+        "Intervals: bootstrap over seeds (two seeds: their two values). *(overlap)*: the two",
+        "intervals overlap, so the seeds run do not settle the comparison (a further seed is due).",
+        "The thesis's PEBL DDQN is shown on the same seeds where it ran.",
+        "",
+    ]
+    headings = {
+        "development": (
+            "Development cells (the variant was chosen here)",
+            f"ε ∈ {{{', '.join(f'{e:g}' for e in DEV_EPSILONS)}}}, seed "
+            f"{', '.join(map(str, DEV_SEEDS))}.",
+        ),
+        "held_out": (
+            "Cells the variant was not chosen on",
+            "Every other ε at every seed, and the development ε at the other seeds.",
+        ),
+        "all_seeds": ("Every seed at every ε (the test as stated)", ""),
+    }
+    for key, (title, text) in headings.items():
+        cells = tables[key]
+        lines += [f"## {title}", ""]
+        if text:
+            lines += [text, ""]
+        if not cells:
+            lines += ["No cell has the improved PEBL and a baseline on these seeds yet.", ""]
+            continue
+        lines += _table(cells) + ["", _tally(cells), ""]
+    unsettled = [
+        f"{c['game']} ε = {c['epsilon']:g} ("
+        + " and ".join(
+            what
+            for what, flag in (
+                (f"return against {c['best_baseline']}", c["intervals_overlap"]),
+                ("over-estimation against 0", c["overestimation_straddles_zero"]),
+            )
+            if flag
+        )
+        + ")"
+        for c in tables["all_seeds"]
+        if c["intervals_overlap"] or c["overestimation_straddles_zero"]
+    ]
+    if unsettled:
+        lines += ["## Comparisons the seeds run do not settle", "", "; ".join(unsettled) + ".", ""]
+    return "\n".join(lines)
+
+
+def write_criteria(rows: Sequence[dict], results: Path) -> bool:
+    """``criteria.json`` and ``criteria.md`` beside the summary when the improved PEBL and a
+    baseline share a cell and seed; False (nothing written) otherwise."""
+    from pebl.io import atomic_path, write_json
+
+    tables = criteria(rows)
+    if not tables["all_seeds"]:
+        return False
+    steps = sorted({int(r["gradient_steps"]) for r in rows})
+    write_json(results / "criteria.json", tables)
+    with atomic_path(results / "criteria.md") as tmp:
+        tmp.write_text(criteria_markdown(tables, steps))
+    return True

@@ -1,0 +1,74 @@
+"""The improved PEBL's acceptance test (experiments/minatar_criteria.py) on hand-made results."""
+
+from pebl.experiments.minatar_criteria import criteria, criteria_markdown, write_criteria
+
+
+def result(algo, game, eps, seed, ret, over=0.0, steps=75_000):
+    return {
+        "algo": algo,
+        "env": f"minatar:{game}",
+        "dataset": {"epsilon": eps},
+        "seed": seed,
+        "gradient_steps": steps,
+        "return_mean": ret,
+        "overestimation": {"mean": over},
+    }
+
+
+def grid(improved_returns, over=-1.0):
+    """Two games' epsilon 0 and 0.2, seeds 0 and 1; baselines bc 10, bcq 8, ddqn 2, cql 9."""
+    rows = []
+    for game in ("breakout", "space_invaders"):
+        for eps in (0.0, 0.2):
+            for seed in (0, 1):
+                for algo, ret in (("bc", 10.0), ("bcq", 8.0), ("ddqn", 2.0), ("cql_discrete", 9.0)):
+                    rows.append(result(algo, game, eps, seed, ret + seed))
+                rows.append(
+                    result("pebl_ddqn_support", game, eps, seed, improved_returns[seed], over)
+                )
+    return rows
+
+
+def test_return_within_five_percent_of_the_best_baseline_holds_and_below_does_not():
+    # best baseline: bc, 10 and 11 over the seeds: mean 10.5, threshold 10.5 - 0.525 = 9.975
+    tables = criteria(grid({0: 9.5, 1: 10.5}))  # mean 10.0
+    cell = tables["all_seeds"][0]
+    assert cell["best_baseline"] == "bc" and cell["threshold"] == 10.5 - 0.05 * 10.5
+    assert cell["return_holds"] and cell["overestimation_holds"]
+    assert cell["intervals_overlap"]  # [9.5, 10.5] against [10, 11]
+    failing = criteria(grid({0: 9.0, 1: 10.9}))["all_seeds"][0]  # mean 9.95 < 9.975
+    assert not failing["return_holds"]
+    assert abs(failing["gap"] - (9.95 - 10.5)) < 1e-12
+
+
+def test_over_estimation_above_zero_fails():
+    cell = criteria(grid({0: 20.0, 1: 20.0}, over=0.3))["all_seeds"][0]
+    assert cell["return_holds"] and not cell["overestimation_holds"]
+    assert not cell["intervals_overlap"]
+
+
+def test_development_cells_are_kept_apart_from_held_out_ones():
+    tables = criteria(grid({0: 10.0, 1: 10.0}))
+    dev = [(c["game"], c["epsilon"], c["seeds"]) for c in tables["development"]]
+    assert dev == [("breakout", 0.2, [0]), ("space_invaders", 0.2, [0])]
+    held = {(c["game"], c["epsilon"]): c["seeds"] for c in tables["held_out"]}
+    assert held[("breakout", 0.0)] == [0, 1] and held[("breakout", 0.2)] == [1]
+    roles = {(c["game"], c["epsilon"]): c["role"] for c in tables["all_seeds"]}
+    assert roles[("breakout", 0.2)] == "mixed" and roles[("breakout", 0.0)] == "held out"
+
+
+def test_a_seed_missing_for_one_baseline_is_left_out_of_that_cell():
+    rows = [r for r in grid({0: 10.0, 1: 10.0}) if not (r["algo"] == "bc" and r["seed"] == 1)]
+    cell = criteria(rows)["all_seeds"][0]
+    assert cell["seeds"] == [0]
+    assert cell["best_return"][0] == 10.0  # bc on seed 0 only
+
+
+def test_markdown_and_files(tmp_path):
+    rows = grid({0: 9.0, 1: 10.9})
+    text = criteria_markdown(criteria(rows), [75_000])
+    assert "75 000 gradient steps" in text and "**no**" in text
+    assert "do not settle" in text
+    assert write_criteria(rows, tmp_path)
+    assert (tmp_path / "criteria.md").read_text() == text
+    assert not write_criteria([r for r in rows if r["algo"] != "pebl_ddqn_support"], tmp_path / "x")
