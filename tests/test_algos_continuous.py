@@ -12,10 +12,11 @@ from pebl.algos import REGISTRY
 from pebl.algos.bc_continuous import GaussianBC, GaussianBCConfig
 from pebl.algos.bcq import BCQ, BCQConfig
 from pebl.algos.cql import CQL, CQLConfig, cql_gap
-from pebl.algos.pebl_sac import PeblSAC, PeblSACConfig
+from pebl.algos.pebl_sac import PeblSAC, PeblSACBCConfig, PeblSACConfig, behaviour_cloning_term
 from pebl.algos.sac import SAC, SACConfig
 from pebl.config import from_dict, to_dict, with_overrides
 from pebl.data import Batch
+from pebl.errors import PeblError
 from pebl.nets.ensemble import EnsembleLinear
 from pebl.nets.policies import (
     VAE,
@@ -279,6 +280,56 @@ def test_pebl_sac_learns_a_contextual_bandit():
         algo.update(Batch(obs=obs, action=a, reward=r, terminal=torch.ones(64), next_obs=obs))
     s = torch.linspace(-1, 1, 5).unsqueeze(1)
     assert (algo.act(s) - 0.5 * s).abs().max().item() < 0.2
+
+
+def test_behaviour_cloning_term_hand_case():
+    lower = torch.tensor([2.0, -4.0], requires_grad=True)
+    mode = torch.tensor([[0.5, 0.0], [0.0, 1.0]])
+    action = torch.tensor([[0.0, 0.0], [0.0, -1.0]])
+    term = behaviour_cloning_term(lower, mode, action)
+    # mean |lower| = 3, mean squared error over the 4 elements = (0.25 + 4) / 4
+    torch.testing.assert_close(term, torch.tensor(3.0 * 4.25 / 4))
+    assert not term.requires_grad  # the scale is detached: no gradient into the lower bound
+
+
+def bandit_policy(config, steps=300):
+    """One-step episodes, r = -4 (a - s/2)^2; the data's actions are a = -s/2 plus small noise,
+    so the reward's best action is far from the data's."""
+    torch.manual_seed(0)
+    algo = PeblSAC((1,), 1, config)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(steps):
+        obs = torch.rand(64, 1, generator=g) * 2 - 1
+        a = (-0.5 * obs + 0.05 * torch.randn(64, 1, generator=g)).clamp(-1, 1)
+        r = -4 * (a[:, 0] - 0.5 * obs[:, 0]) ** 2
+        metrics = algo.update(
+            Batch(obs=obs, action=a, reward=r, terminal=torch.ones(64), next_obs=obs)
+        )
+    return algo, metrics
+
+
+def test_pebl_sac_bc_keeps_the_actor_at_the_data_where_the_clone_term_is_large():
+    base = dict(heads=3, hidden=(32, 32), actor_hidden=(32,), actor_learning_rate=1e-3)
+    s = torch.linspace(-1, 1, 5).unsqueeze(1)
+    cloned, metrics = bandit_policy(PeblSACBCConfig(**base, bc_weight=20.0))
+    assert "bc_term" in metrics
+    assert (cloned.act(s) + 0.5 * s).abs().max().item() < 0.15  # at the data's action
+    free, metrics = bandit_policy(PeblSACConfig(**base))
+    assert "bc_term" not in metrics
+    assert (free.act(s) + 0.5 * s).abs().max().item() > 0.3  # drawn off it by the reward
+
+
+def test_pebl_sac_bc_at_weight_zero_is_pebl_sac_and_negative_weights_are_refused():
+    batch = make_batch(heads=3)
+    runs = []
+    for cfg in (TINY["pebl_sac"][1], PeblSACBCConfig(**dataclasses.asdict(TINY["pebl_sac"][1]))):
+        torch.manual_seed(0)
+        algo = PeblSAC(OBS, ACT, dataclasses.replace(cfg, bc_weight=0.0))
+        runs.append(algo.update(batch)["actor_loss"])
+    assert torch.equal(runs[0], runs[1])
+    assert PeblSACBCConfig().bc_weight == 0.4 and REGISTRY["pebl_sac_bc"][1] is PeblSACBCConfig
+    with pytest.raises(PeblError, match="bc_weight"):
+        PeblSAC(OBS, ACT, dataclasses.replace(TINY["pebl_sac"][1], bc_weight=-1.0))
 
 
 # --- SAC, CQL, BCQ, BC -------------------------------------------------------------------------

@@ -72,6 +72,7 @@ INFERENCE_STATE: dict[str, tuple[str, ...]] = {
     "bc": ("policy",),
     "bcq": ("net",),
     "pebl_sac": ("actor", "critic", "c_pi"),
+    "pebl_sac_bc": ("actor", "critic", "c_pi"),
     "sac": ("actor", "critic"),
     "cql": ("actor", "critic"),
     "bc_gaussian": ("actor",),
@@ -549,7 +550,8 @@ def read_algorithm(path: str | Path, device: str | torch.device = "cpu"):
             n_actions,
             kind == "discrete",
             "unknown",
-            name in ("pebl_ddqn", "pebl_ddqn_frozen", "pebl_ddqn_support", "pebl_sac"),
+            name
+            in ("pebl_ddqn", "pebl_ddqn_frozen", "pebl_ddqn_support", "pebl_sac", "pebl_sac_bc"),
             None,
         )
     check_fits(

@@ -20,7 +20,7 @@ from pebl.algos.pebl_ddqn import (
     PeblDDQNFrozenPriorConfig,
     PeblDDQNSupportConfig,
 )
-from pebl.algos.pebl_sac import PeblSAC, PeblSACConfig
+from pebl.algos.pebl_sac import PeblSAC, PeblSACBCConfig, PeblSACConfig
 from pebl.algos.sac import SAC, SACConfig
 from pebl.errors import PeblError
 
@@ -51,6 +51,7 @@ REGISTRY: dict[str, tuple[AlgorithmClass, type[DataclassInstance], str]] = {
     "bcq": (DiscreteBCQ, DiscreteBCQConfig, "discrete"),
     "cql_discrete": (DiscreteCQL, DiscreteCQLConfig, "discrete"),
     "pebl_sac": (PeblSAC, PeblSACConfig, "continuous"),
+    "pebl_sac_bc": (PeblSAC, PeblSACBCConfig, "continuous"),  # TD3+BC's clone term
     "sac": (SAC, SACConfig, "continuous"),
     "bc_gaussian": (GaussianBC, GaussianBCConfig, "continuous"),
     "bcq_vae": (BCQ, BCQConfig, "continuous"),

@@ -26,6 +26,19 @@ a~ and a' are drawn once, from the policy as it is at the start of the step (rlk
 the same); the actor and the target use the alpha and C_pi of *after* steps 1-2. Acting:
 tanh(mean) of the actor; ``value`` reports mu, sigma and mu - C_pi sigma.
 
+``bc_weight`` w > 0 (the named variant ``pebl_sac_bc``; 0, the thesis's method, by default)
+adds behaviour cloning to step 3, TD3+BC's regulariser (Fujimoto & Gu 2021) on the lower bound:
+
+    3'. actor:  L = mean_s [ alpha log pi(a~|s) - lower(s, a~) ]
+                    + w * mean_s |lower(s, a~)| * mean_{s, i} (tanh(mean_pi(s))_i - a_i)^2
+
+with the scale ``mean |lower|`` detached, so that w is free of the reward's scale: TD3+BC's
+``alpha_TD3BC = 2.5`` is w = 1 / 2.5 = 0.4. The clone term pulls the action the policy *acts
+with* (tanh of its mean) toward the data's action; an expert data set's actions sit in a narrow
+region where the ensemble's spread need not grow outside it (the MinAtar diagnosis,
+results/minatar/ablation/), so the lower bound alone need not keep the actor there. The
+critics' target and the pessimism are unchanged.
+
 Defaults (docs/defaults.md): H = 15, beta = 10, mask probability 0.8, MLPs 256-256 ELU, log-std in
 [-20, 2], C_y = 1, C_pi and alpha log-parameterised from 1 and learnt (``auto_c_pi`` /
 ``auto_alpha`` fix them), Adam lr 3e-4 everywhere, every gradient clipped to norm 10,
@@ -72,6 +85,22 @@ class PeblSACConfig(SACConfig):
     # the priors on (s, a) at every step. The same function; rounding may differ in the last
     # bit (another batch size). Off by default (the reference computes them every step).
     cache_data_priors: bool = False
+    bc_weight: float = 0.0  # w of the behaviour-cloning term in the actor's loss (see above)
+
+
+@dataclass(frozen=True)
+class PeblSACBCConfig(PeblSACConfig):
+    """The registry's ``pebl_sac_bc``: PEBL SAC with TD3+BC's behaviour-cloning term at its
+    published weight (alpha_TD3BC = 2.5, i.e. w = 0.4), fixed before any run on pebl's
+    locomotion data (a named algorithm, so tables keep it apart from ``pebl_sac``)."""
+
+    bc_weight: float = 0.4
+
+
+def behaviour_cloning_term(lower_pi: Tensor, mode: Tensor, action: Tensor) -> Tensor:
+    """``mean |lower_pi| (detached) * mean (mode - action)^2``: step 3's clone term for w = 1
+    (``lower_pi [B]``, ``mode`` and ``action [B, |A|]``)."""
+    return lower_pi.detach().abs().mean() * (mode - action).pow(2).mean()
 
 
 def per_head_min(q: Tensor) -> Tensor:
@@ -94,6 +123,8 @@ class PeblSAC(SAC):
             raise PeblError(
                 f"pebl_sac: heads must be >= 2 for a standard deviation, got {config.heads}"
             )
+        if config.bc_weight < 0:
+            raise PeblError(f"pebl_sac: bc_weight must be >= 0, got {config.bc_weight}")
         super().__init__(obs_shape, act_dim, config, device)
         self.mask_heads, self.mask_prob = config.heads, config.mask_prob
         self.c_pi = LogScalar(config.c_pi).to(self.device)
@@ -169,6 +200,10 @@ class PeblSAC(SAC):
         # 3. actor on the pessimistic value.
         lower_pi = mu_pi - c_pi * sigma_pi
         actor_loss = (alpha * log_pi - lower_pi).mean()
+        if cfg.bc_weight > 0:
+            clone = behaviour_cloning_term(lower_pi, self.actor.mode(obs), batch.action)
+            actor_loss = actor_loss + cfg.bc_weight * clone
+            metrics["bc_term"] = clone.detach()
         # 4. critics: masked Huber of every head against the one shared pessimistic target.
         y = self.target_from(batch.reward, batch.terminal, m_next, next_log_pi)
         td = TD_LOSSES[cfg.td_loss]  # Huber (delta 1) by default

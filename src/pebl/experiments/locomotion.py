@@ -29,7 +29,16 @@ from pebl.experiments.stats import bootstrap_ci
 TASKS = ("halfcheetah", "hopper", "walker2d")
 KINDS = ("random", "medium", "medium-replay", "expert")
 ALGOS = ("pebl_sac", "sac", "bc_gaussian", "bcq_vae", "cql")
-NAMES = {"pebl_sac": "PEBL SAC", "sac": "SAC", "bc_gaussian": "BC", "bcq_vae": "BCQ", "cql": "CQL"}
+# Named variants a grid may add with --algos (tabled and plotted when their results exist).
+VARIANTS = ("pebl_sac_bc",)
+NAMES = {
+    "pebl_sac": "PEBL SAC",
+    "sac": "SAC",
+    "bc_gaussian": "BC",
+    "bcq_vae": "BCQ",
+    "cql": "CQL",
+    "pebl_sac_bc": "PEBL SAC+BC",
+}
 
 # Thesis Table 7.2 (normalised, D4RL -v0/-v2 files; SAC / BC / BCQ from the D4RL paper, CQL
 # from its paper, PEBL SAC the thesis's own), per kind: (halfcheetah, hopper, walker2d).
@@ -129,6 +138,7 @@ class LocomotionGrid(Grid[tuple[str, str], Profile]):
     name = "locomotion"
     algo_kind = "continuous"
     algos = ALGOS
+    known_algos = ALGOS + VARIANTS
     profiles = PROFILES
 
     def add_axes(self, p: argparse.ArgumentParser) -> None:
@@ -240,7 +250,7 @@ def summary_table(summary: list[dict]) -> str:
     """Table 7.2's layout: one row per (kind, task), one column per algorithm, each cell
     ``pebl's score ± half its seed interval (thesis)``, then the public anchors."""
     by = {(e["kind"], e["task"], e["algo"]): e for e in summary}
-    algos = [a for a in ALGOS if any(k[2] == a for k in by)]
+    algos = [a for a in ALGOS + VARIANTS if any(k[2] == a for k in by)]
     steps = sorted({s for e in summary for s in e["gradient_steps"]})
     lines = [
         f"Normalised final score, mean over seeds ± half the 95 % bootstrap interval "
@@ -304,7 +314,7 @@ def _curves(rows: list[dict], results: Path) -> None:
     nrows = (len(panels) + cols - 1) // cols
     fig, axes = plt.subplots(nrows, cols, figsize=(4.6 * cols, 3.4 * nrows), squeeze=False)
     for ax, (task, kind) in zip(axes.flat, panels, strict=False):
-        for i, algo in enumerate(ALGOS):
+        for i, algo in enumerate(ALGOS + VARIANTS):
             curves = []
             for r in rows:
                 if _cell(r) == (task, kind) and r["algo"] == algo and r.get("learning_curve"):
@@ -338,11 +348,12 @@ def _curves(rows: list[dict], results: Path) -> None:
 
 
 def _pessimism(results: Path) -> None:
-    """``pessimism.png`` (where PEBL SAC ran): its training metrics per data set, mean over
-    seeds. Top: C_pi and sigma at the actor's actions over sigma at the data's; bottom: the
-    ensemble mean at the actor's actions minus at the data's, and its lower bound minus the
-    data's mean. What the expert-data failure is read from (thesis §7.3): a policy that leaves
-    the data where the spread does not grow shows sigma ratio ~1 and a rising value gap."""
+    """``pessimism.png`` (where PEBL SAC or its variant ran): its training metrics per data set
+    and algorithm, mean over seeds. Top: C_pi and sigma at the actor's actions over sigma at
+    the data's; bottom: the ensemble mean at the actor's actions minus at the data's, and its
+    lower bound minus the data's mean. What the expert-data failure is read from (thesis
+    §7.3): a policy that leaves the data where the spread does not grow shows sigma ratio ~1
+    and a rising value gap."""
     import csv
 
     import matplotlib
@@ -354,7 +365,11 @@ def _pessimism(results: Path) -> None:
     from pebl.io import atomic_path
 
     panels: dict[str, list[dict[str, np.ndarray]]] = {}
-    for path in sorted((results / "metrics").glob("*_pebl_sac_seed*.csv")):
+    for path in sorted((results / "metrics").glob("*_pebl_sac*_seed*.csv")):
+        cell, _, algo_seed = path.stem.partition("_pebl_sac")
+        algo = "pebl_sac" + algo_seed.rpartition("_seed")[0]
+        if algo not in ("pebl_sac", *VARIANTS):
+            continue
         with path.open() as f:
             rows = list(csv.DictReader(f))
         needed = (
@@ -369,7 +384,7 @@ def _pessimism(results: Path) -> None:
         if not rows or any(k not in rows[0] for k in needed):
             continue
         cols = {k: np.array([float(r[k] or "nan") for r in rows]) for k in needed}
-        panels.setdefault(path.stem.split("_pebl_sac_seed")[0], []).append(cols)
+        panels.setdefault(f"{cell} {NAMES[algo]}", []).append(cols)
     if not panels:
         return
     names = sorted(panels)
