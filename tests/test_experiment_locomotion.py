@@ -62,6 +62,8 @@ def test_tiny_locomotion_grid_runs_resumes_and_aggregates(tmp_path):
     assert "BCQ" not in header and "EDAC" in header  # only the algorithms that ran
     assert (tmp_path / "results" / "curves.png").stat().st_size > 1000
     assert (tmp_path / "results" / "pessimism.png").stat().st_size > 1000  # PEBL SAC's metrics
+    table = (tmp_path / "results" / "pessimism.md").read_text()
+    assert "| hopper-expert PEBL SAC | 1 | 40 |" in table
     before = {p: p.stat().st_mtime_ns for p in runs}
     assert main(args) == 0  # finished runs are skipped
     assert all(p.stat().st_mtime_ns == t for p, t in before.items())

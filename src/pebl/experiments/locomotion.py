@@ -416,6 +416,7 @@ def _pessimism(results: Path) -> None:
         bottom.axhline(0.0, color="grey", lw=0.6, ls=":")
         bottom.set(xlabel="gradient steps")
         bottom.legend(fontsize=7)
+    write_pessimism_table(panels, results)
     axes[0, 0].set_ylabel("pessimism")
     axes[1, 0].set_ylabel("value gap")
     fig.suptitle("PEBL SAC during training: its pessimism at the actor's actions", fontsize=10)
@@ -423,6 +424,39 @@ def _pessimism(results: Path) -> None:
     with atomic_path(results / "pessimism.png") as tmp:
         fig.savefig(tmp, format="png", dpi=110)
     plt.close(fig)
+
+
+def write_pessimism_table(panels: dict[str, list[dict[str, Any]]], results: Path) -> None:
+    """``pessimism.md``: the numbers ``pessimism.png`` draws, averaged over the last tenth of
+    the logged steps and over seeds, one row per (data set, algorithm)."""
+    import numpy as np
+
+    from pebl.io import atomic_path
+
+    lines = [
+        "PEBL SAC's pessimism at the end of training: mean over the last tenth of the logged "
+        "steps and over seeds (the curves: `pessimism.png`).",
+        "",
+        "| data set, algorithm | seeds | steps | C_π | σ(π) / σ(data) | μ(s, π) − μ(s, a_data) "
+        "| (μ − C_π σ)(s, π) − μ(s, a_data) |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for name in sorted(panels):
+        runs = panels[name]
+        n = min(len(r["step"]) for r in runs)
+        tail = slice(n - max(1, n // 10), n)
+
+        def last(key: str, runs: list[dict[str, Any]] = runs, tail: slice = tail) -> float:
+            return float(np.nanmean([r[key][tail] for r in runs]))
+
+        ratio = last("sigma_policy") / last("sigma_data")
+        lines.append(
+            f"| {name} | {len(runs)} | {int(runs[0]['step'][n - 1])} | {last('c_pi'):.3g} | "
+            f"{ratio:.3g} | {last('q_policy_mean') - last('q_data_mean'):+.3g} | "
+            f"{last('lower_policy_mean') - last('q_data_mean'):+.3g} |"
+        )
+    with atomic_path(results / "pessimism.md") as tmp:
+        tmp.write_text("\n".join(lines) + "\n")
 
 
 __all__ = ["GRID", "PROFILES", "aggregate"]
