@@ -86,3 +86,19 @@ def test_unknown_kind_or_task_is_one_line_before_any_work(tmp_path, capsys):
     assert main([*base, "--tasks", "ant"]) == 2
     assert "unknown task" in capsys.readouterr().err
     assert not (tmp_path / "data").exists()
+
+
+def test_pessimism_panels_keep_pebl_sac_and_its_variant_apart(tmp_path):
+    from pebl.experiments.locomotion import _pessimism
+
+    metrics = tmp_path / "metrics"
+    metrics.mkdir()
+    header = "step,c_pi,sigma_data,sigma_policy,q_data_mean,q_policy_mean,lower_policy_mean\n"
+    for name, c_pi in (("pebl_sac", 2.0), ("pebl_sac_bc", 0.5), ("sac", 9.0)):
+        rows = "".join(f"{s},{c_pi},1.0,1.5,10.0,12.0,11.0\n" for s in range(0, 100, 10))
+        (metrics / f"hopper-expert_{name}_seed0.csv").write_text(header + rows)
+    _pessimism(tmp_path)
+    table = (tmp_path / "pessimism.md").read_text()
+    assert "| hopper-expert PEBL SAC | 1 | 90 | 2 | 1.5 | +2 | +1 |" in table
+    assert "| hopper-expert PEBL SAC+BC | 1 | 90 | 0.5 |" in table
+    assert "| hopper-expert SAC " not in table  # SAC has no ensemble

@@ -35,16 +35,18 @@ def test_return_within_five_percent_of_the_best_baseline_holds_and_below_does_no
     cell = tables["all_seeds"][0]
     assert cell["best_baseline"] == "bc" and cell["threshold"] == 10.5 - 0.05 * 10.5
     assert cell["return_holds"] and cell["overestimation_holds"]
-    assert cell["intervals_overlap"]  # [9.5, 10.5] against [10, 11]
+    # paired differences -0.5 and -0.5: their interval stays above the line at -0.525
+    assert not cell["return_unsettled"] and not cell["overestimation_unsettled"]
     failing = criteria(grid({0: 9.0, 1: 10.9}))["all_seeds"][0]  # mean 9.95 < 9.975
     assert not failing["return_holds"]
     assert abs(failing["gap"] - (9.95 - 10.5)) < 1e-12
+    assert failing["return_unsettled"]  # differences -1.0 and -0.1 straddle -0.525
 
 
 def test_over_estimation_above_zero_fails():
     cell = criteria(grid({0: 20.0, 1: 20.0}, over=0.3))["all_seeds"][0]
     assert cell["return_holds"] and not cell["overestimation_holds"]
-    assert not cell["intervals_overlap"]
+    assert not cell["return_unsettled"] and not cell["overestimation_unsettled"]
 
 
 def test_development_cells_are_kept_apart_from_held_out_ones():
@@ -64,6 +66,32 @@ def test_a_seed_missing_for_one_baseline_is_left_out_of_that_cell():
     assert cell["best_return"][0] == 10.0  # bc on seed 0 only
 
 
+def test_one_seed_is_unsettled_and_baselines_without_the_seeds_do_not_drop_the_cell():
+    rows = [r for r in grid({0: 10.0, 1: 10.0}) if r["seed"] == 0 or r["algo"] == "bcq"]
+    rows = [r for r in rows if not (r["algo"] == "bcq" and r["seed"] == 0)]  # bcq: seed 1 only
+    tables = criteria(rows)
+    cell = tables["all_seeds"][0]
+    assert cell["seeds"] == [0] and cell["baselines"] == ["bc", "cql_discrete", "ddqn"]
+    assert cell["return_unsettled"] and cell["overestimation_unsettled"]
+    assert "one seed" in criteria_markdown(tables, [75_000])
+
+
+def test_roles_follow_the_seeds_judged():
+    rows = [dict(r, seed=r["seed"] + 1) for r in grid({0: 10.0, 1: 10.0})]  # seeds 1 and 2
+    roles = {(c["game"], c["epsilon"]): c["role"] for c in criteria(rows)["all_seeds"]}
+    assert roles[("breakout", 0.2)] == "held out"  # a development epsilon, no development seed
+    assert not criteria(rows)["development"]
+
+
+def test_a_missing_over_estimation_fails_its_criterion_without_an_error():
+    rows = grid({0: 10.0, 1: 10.0})
+    for r in rows:
+        if r["algo"] == "pebl_ddqn_support":
+            r["overestimation"] = None
+    cell = criteria(rows)["all_seeds"][0]
+    assert not cell["overestimation_holds"] and cell["overestimation_unsettled"]
+
+
 def test_markdown_and_files(tmp_path):
     rows = grid({0: 9.0, 1: 10.9})
     text = criteria_markdown(criteria(rows), [75_000])
@@ -71,4 +99,5 @@ def test_markdown_and_files(tmp_path):
     assert "do not settle" in text
     assert write_criteria(rows, tmp_path)
     assert (tmp_path / "criteria.md").read_text() == text
-    assert not write_criteria([r for r in rows if r["algo"] != "pebl_ddqn_support"], tmp_path / "x")
+    assert not write_criteria([r for r in rows if r["algo"] != "pebl_ddqn_support"], tmp_path)
+    assert not (tmp_path / "criteria.md").exists()  # a stale verdict is removed

@@ -209,7 +209,7 @@ def _cell(r: dict) -> tuple[str, str]:
 
 def aggregate(results: Path) -> dict:
     """``summary.json``, ``summary.md`` (beside Table 7.2 and the anchors), ``curves.png`` and,
-    where PEBL SAC ran, ``pessimism.png``."""
+    where PEBL SAC or ``pebl_sac_bc`` ran, ``pessimism.png`` and ``pessimism.md``."""
     from pebl.io import atomic_path, write_json
 
     rows = [json.loads(p.read_text()) for p in sorted((results / "runs").glob("*.json"))]
@@ -427,8 +427,9 @@ def _pessimism(results: Path) -> None:
 
 
 def write_pessimism_table(panels: dict[str, list[dict[str, Any]]], results: Path) -> None:
-    """``pessimism.md``: the numbers ``pessimism.png`` draws, averaged over the last tenth of
-    the logged steps and over seeds, one row per (data set, algorithm)."""
+    """``pessimism.md``: the quantities ``pessimism.png`` draws, averaged over the last tenth of
+    the logged steps and over seeds (missing values skipped), one row per (data set,
+    algorithm)."""
     import numpy as np
 
     from pebl.io import atomic_path

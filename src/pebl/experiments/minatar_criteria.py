@@ -5,11 +5,13 @@ What must hold, per game and epsilon, mean over seeds (the MinAtar issue's item 
 * over-estimation of the ensemble mean at s0 <= 0;
 * return >= best of the baselines (BC, BCQ, DDQN, discrete CQL) - 5 % of that best's size.
 
-Every comparison uses the seeds that every compared learner has at that cell, so a cell with a
-seed missing for one baseline is not judged on a different seed set. Intervals are the
+Every comparison uses the seeds that every compared learner has at that cell (``judge_cell``
+says which), so no two means of a verdict are over different seeds. Intervals are the
 percentile bootstrap over seeds of ``stats.bootstrap_ci`` (with two seeds: the two seeds'
-values); a comparison whose two intervals overlap is not settled by the seeds run, and the
-cell is listed for another seed.
+values). A verdict is *unsettled* when one seed ran, or when the interval of the paired
+difference to the best baseline (the learners of a cell and seed share a data set) reaches
+across the -5 % line, or the over-estimation's interval across 0; such cells are listed for
+another seed.
 
 The variant was chosen on development cells (``DEV_EPSILONS`` at ``DEV_SEEDS``); the table is
 written three times: development cells only, the cells it was not chosen on (every other
@@ -47,6 +49,12 @@ def _ci(values: Sequence[float]) -> tuple[float, float, float]:
     return bootstrap_ci(list(values))
 
 
+def _overestimation(result: dict) -> float:
+    over = result.get("overestimation") or {}
+    value = over.get("mean")
+    return float("nan") if value is None else float(value)
+
+
 def judge_cell(
     runs: dict[str, dict[int, dict]],
     seeds: Iterable[int],
@@ -54,18 +62,17 @@ def judge_cell(
     baselines: Sequence[str] = BASELINES,
     tolerance: float = TOLERANCE,
 ) -> dict[str, Any] | None:
-    """One cell's verdict over the given seeds (those all compared learners have there), or
-    None when the improved learner or every baseline lacks them. ``runs``: label -> seed ->
-    result dict."""
-    present = [b for b in baselines if b in runs]
-    if improved not in runs or not present:
+    """One cell's verdict, or None when no seed of ``seeds`` has the improved learner and a
+    baseline. ``runs``: label -> seed -> result dict. Every mean is over the same seeds: the
+    baselines compared are those of the seed (among ``seeds`` the improved learner ran) with
+    the most baselines, lowest seed first; the seeds used are those where all of them ran."""
+    candidates = sorted(set(seeds) & set(runs.get(improved, {})))
+    coverage = {s: {b for b in baselines if s in runs.get(b, {})} for s in candidates}
+    if not coverage or not max(map(len, coverage.values())):
         return None
-    common = set(seeds) & set(runs[improved])
-    for b in present:
-        common &= set(runs[b])
-    if not common:
-        return None
-    seeds_used = sorted(common)
+    widest = max(candidates, key=lambda s: (len(coverage[s]), -s))
+    present = [b for b in baselines if b in coverage[widest]]
+    seeds_used = [s for s in candidates if coverage[s] >= coverage[widest]]
 
     def returns(label: str) -> list[float]:
         return [float(runs[label][s]["return_mean"]) for s in seeds_used]
@@ -74,8 +81,11 @@ def judge_cell(
     best = max(present, key=lambda b: base[b][0])
     best_mean, best_low, best_high = base[best]
     ret, low, high = _ci(returns(improved))
-    over = _ci([float(runs[improved][s]["overestimation"]["mean"]) for s in seeds_used])
-    threshold = best_mean - tolerance * abs(best_mean)
+    over = _ci([_overestimation(runs[improved][s]) for s in seeds_used])
+    margin = tolerance * abs(best_mean)
+    # paired over seeds (every learner of a cell and seed trains on the same data set)
+    diff = _ci([a - b for a, b in zip(returns(improved), returns(best), strict=True)])
+    one_seed = len(seeds_used) == 1
     entry: dict[str, Any] = {
         "seeds": seeds_used,
         "baselines": sorted(present),
@@ -83,15 +93,16 @@ def judge_cell(
         "return": [ret, low, high],
         "best_baseline": best,
         "best_return": [best_mean, best_low, best_high],
-        "threshold": threshold,
+        "threshold": best_mean - margin,
         "gap": ret - best_mean,
+        "gap_ci95": [diff[1], diff[2]],
         "relative_gap": (ret - best_mean) / abs(best_mean) if best_mean else None,
-        "return_holds": ret >= threshold,
+        "return_holds": ret >= best_mean - margin,
         "overestimation": list(over),
-        "overestimation_holds": over[0] <= 0.0,
-        "overestimation_straddles_zero": len(seeds_used) > 1 and over[1] <= 0.0 <= over[2],
-        # an interval over one seed is a point: nothing to settle by seeds yet
-        "intervals_overlap": len(seeds_used) > 1 and low <= best_high and best_low <= high,
+        "overestimation_holds": over[0] <= 0.0,  # False for a missing (NaN) estimate
+        # not settled by the seeds run: one seed, or an interval across the criterion's line
+        "return_unsettled": one_seed or diff[1] <= -margin <= diff[2],
+        "overestimation_unsettled": one_seed or not over[1] > 0.0 and not over[2] < 0.0,
         "baseline_returns": {b: base[b][0] for b in present},
     }
     thesis = runs.get(THESIS_PEBL, {})
@@ -100,9 +111,18 @@ def judge_cell(
             float(thesis[s]["return_mean"]) for s in seeds_used
         ) / len(seeds_used)
         entry["thesis_pebl_overestimation"] = sum(
-            float(thesis[s]["overestimation"]["mean"]) for s in seeds_used
+            _overestimation(thesis[s]) for s in seeds_used
         ) / len(seeds_used)
     return entry
+
+
+def role_of(seeds: Iterable[int], dev_epsilon: bool) -> str:
+    """``development`` (a development epsilon at development seeds only), ``held out`` (no
+    development seed of a development epsilon) or ``mixed``."""
+    used, dev = set(seeds), set(DEV_SEEDS)
+    if not dev_epsilon or not used & dev:
+        return "held out"
+    return "development" if used <= dev else "mixed"
 
 
 def criteria(rows: Sequence[dict]) -> dict[str, list[dict]]:
@@ -122,13 +142,9 @@ def criteria(rows: Sequence[dict]) -> dict[str, list[dict]]:
         }
         for table, seeds in splits.items():
             verdict = judge_cell(runs, seeds) if seeds else None
-            if verdict is None:
-                continue
-            if table == "all_seeds" and dev:
-                role = "mixed" if set(verdict["seeds"]) - set(DEV_SEEDS) else "development"
-            else:
-                role = "development" if table == "development" else "held out"
-            out[table].append({"game": game, "epsilon": eps, "role": role, **verdict})
+            if verdict is not None:
+                role = role_of(verdict["seeds"], dev)
+                out[table].append({"game": game, "epsilon": eps, "role": role, **verdict})
     return out
 
 
@@ -155,8 +171,9 @@ def _table(cells: list[dict]) -> list[str]:
             f"| {c['game']} | {c['epsilon']:g} | {','.join(map(str, c['seeds']))} | {c['role']} | "
             f"{_interval(c['return'])} | {c['best_baseline']} {_interval(c['best_return'])}"
             f"{missing} | {c['gap']:+.2f}{rel} | {'yes' if c['return_holds'] else '**no**'}"
-            f"{' (overlap)' if c['intervals_overlap'] else ''} | "
-            f"{c['overestimation'][0]:+.2f} | {'yes' if c['overestimation_holds'] else '**no**'} "
+            f"{' (unsettled)' if c['return_unsettled'] else ''} | "
+            f"{c['overestimation'][0]:+.2f} | {'yes' if c['overestimation_holds'] else '**no**'}"
+            f"{' (unsettled)' if c['overestimation_unsettled'] else ''} "
             f"| {thesis} |"
         )
     return lines
@@ -178,8 +195,10 @@ def criteria_markdown(tables: dict[str, list[dict]], steps: Sequence[int]) -> st
         "mean over the seeds every compared learner has there: the improved PEBL's return",
         f"against the best of {', '.join(BASELINES)} minus {TOLERANCE:.0%} of its size, and the",
         "over-estimation of its ensemble mean at s₀ (estimate − discounted return) against 0.",
-        "Intervals: bootstrap over seeds (two seeds: their two values). *(overlap)*: the two",
-        "intervals overlap, so the seeds run do not settle the comparison (a further seed is due).",
+        "Intervals: bootstrap over seeds (two seeds: their two values). *(unsettled)*: one seed",
+        "only, or the interval of the paired (same data set) difference to the best baseline",
+        "reaches across the −5 % line, or the over-estimation's interval across 0: the seeds",
+        "run do not settle the verdict (a further seed is due).",
         "The thesis's PEBL DDQN is shown on the same seeds where it ran.",
         "",
     ]
@@ -209,14 +228,14 @@ def criteria_markdown(tables: dict[str, list[dict]], steps: Sequence[int]) -> st
         + " and ".join(
             what
             for what, flag in (
-                (f"return against {c['best_baseline']}", c["intervals_overlap"]),
-                ("over-estimation against 0", c["overestimation_straddles_zero"]),
+                (f"return against {c['best_baseline']}", c["return_unsettled"]),
+                ("over-estimation against 0", c["overestimation_unsettled"]),
             )
             if flag
         )
-        + ")"
+        + (", one seed)" if len(c["seeds"]) == 1 else ")")
         for c in tables["all_seeds"]
-        if c["intervals_overlap"] or c["overestimation_straddles_zero"]
+        if c["return_unsettled"] or c["overestimation_unsettled"]
     ]
     if unsettled:
         lines += ["## Comparisons the seeds run do not settle", "", "; ".join(unsettled) + ".", ""]
@@ -230,6 +249,8 @@ def write_criteria(rows: Sequence[dict], results: Path) -> bool:
 
     tables = criteria(rows)
     if not tables["all_seeds"]:
+        for stale in ("criteria.json", "criteria.md"):  # from runs since removed
+            (results / stale).unlink(missing_ok=True)
         return False
     steps = sorted({int(r["gradient_steps"]) for r in rows})
     write_json(results / "criteria.json", tables)
