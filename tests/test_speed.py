@@ -4,6 +4,8 @@ run's identity only when set."""
 from __future__ import annotations
 
 import copy
+import os
+import platform
 from pathlib import Path
 
 import pytest
@@ -166,6 +168,38 @@ def test_the_allocator_setting_has_a_way_out(monkeypatch: pytest.MonkeyPatch):
     monkeypatch.setenv("PEBL_KEEP_FREED_MEMORY", "maybe")
     with pytest.raises(PeblError, match="PEBL_KEEP_FREED_MEMORY='maybe'"):
         keep_freed_memory()
+
+
+LARGE_BLOCKS = """
+import resource, torch, torch.nn.functional as F
+from pebl.speed import keep_freed_memory
+assert keep_freed_memory()
+torch.set_num_threads(1)
+g = torch.Generator().manual_seed(0)
+w1, w2 = torch.randn(30, 14, 256, generator=g), torch.randn(30, 256, 256, generator=g)
+kept = []
+with torch.no_grad():
+    for _ in range(16):  # a prior table's chunks: two 125 MB activations each
+        x = torch.randn(4096, 14, generator=g).expand(30, -1, -1)
+        h = F.elu(torch.bmm(F.elu(torch.bmm(x, w1)), w2))
+        kept.append(h[:, :, 0].clone())  # a small block kept between the large ones
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6)
+"""
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="a glibc allocator setting")
+def test_kept_freed_memory_does_not_grow_on_a_loop_of_large_blocks():
+    """Blocks above the mmap threshold are mapped and returned; with the threshold at 256 MB
+    this loop peaked at 3.1 GB and grew by ~120 MB a chunk (6 GB after 40), at 32 MB 0.63 GB."""
+    import subprocess
+    import sys
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PEBL_KEEP_FREED_MEMORY": "1"}
+    out = subprocess.run(
+        [sys.executable, "-c", LARGE_BLOCKS], capture_output=True, text=True, env=env, check=True
+    )
+    peak_gb = float(out.stdout.split()[-1])
+    assert peak_gb < 1.2, f"peak resident {peak_gb:.2f} GB over 16 chunks of 2 x 125 MB"
 
 
 def test_precision_auto_picks_bf16_only_where_native(monkeypatch):

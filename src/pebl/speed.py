@@ -93,6 +93,7 @@ class SpeedOptions:
 
 # glibc's mallopt parameters (malloc.h)
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+MMAP_THRESHOLD = 32 << 20  # bytes; see keep_freed_memory
 _allocator_tuned = False
 #: environment variable: ``0`` leaves glibc's allocator settings alone (``1`` or unset: tune)
 KEEP_FREED_MEMORY_ENV = "PEBL_KEEP_FREED_MEMORY"
@@ -120,10 +121,11 @@ def keep_freed_memory() -> bool:
         return False
     try:
         libc = ctypes.CDLL("libc.so.6")
-        # 32 MB: glibc's own ceiling for its dynamic threshold. Higher (256 MB was tried), the
-        # heap serves 100 MB+ blocks too, and a loop of them (PEBL SAC's prior table over 1M
-        # transitions: 125 MB activations a chunk) grew the process past 20 GB: fragmentation.
-        ok = libc.mallopt(_M_MMAP_THRESHOLD, 32 << 20) == 1
+        # MMAP_THRESHOLD = 32 MB: glibc's own ceiling for its dynamic threshold. Higher (256 MB
+        # was tried), the heap serves 100 MB+ blocks too, and a loop of them (PEBL SAC's prior
+        # table over 1M transitions: 125 MB activations a chunk) grew the process past 20 GB
+        # by fragmentation (tests/test_speed.py keeps it from coming back).
+        ok = libc.mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD) == 1
         ok = libc.mallopt(_M_TRIM_THRESHOLD, 1 << 30) == 1 and ok
     except (OSError, AttributeError):
         return False
