@@ -90,12 +90,13 @@ def test_ray_backend_gives_local_files_and_resumes_a_killed_task(tmp_path):
         "pebl.cli",
         *grid_args(tmp_path, "ray", "--backend", "ray", algos="ddqn", steps=steps),
     ]
-    env = {**os.environ, "RAY_ADDRESS": ""}
+    # Ray runs its workers at niceness 15: beside busy jobs they starved past the timeouts
+    env = {**os.environ, "RAY_ADDRESS": "", "RAY_worker_niceness": "0"}
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     checkpoint = (
         tmp_path / "runs_ray" / "tiny" / "breakout" / "eps0.5" / "seed0" / "ddqn" / "checkpoint.pt"
     )
-    deadline = time.time() + 600  # generous: Ray runs its workers niced, slow on a busy machine
+    deadline = time.time() + 600  # generous: a busy machine
     while not checkpoint.exists() and time.time() < deadline and proc.poll() is None:
         time.sleep(0.2)
     if not checkpoint.exists():  # say why: the grid process's own last words, if it ended
