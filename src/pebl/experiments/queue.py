@@ -10,6 +10,8 @@ dies, so a killed worker never blocks its job), runs it through ``bash -c`` and,
 comma-separated) to git at once. The commands themselves resume killed runs (every pebl
 training and grid command does), so a job interrupted in one run of the queue continues in the next.
 
+``--status`` prints what is done, running and next without running or locking anything.
+
 Start two single-thread workers in the background on a 2-core machine::
 
     OMP_NUM_THREADS=1 pebl queue results/queue.txt --commit &
@@ -147,6 +149,52 @@ def run_queue(path: Path, state: Path, do_commit: bool, once: bool = False) -> i
             return failures
 
 
+def held_locks() -> set[tuple[int, int, int]]:
+    """(device major, minor, inode) of the files some process holds an ``flock`` on (Linux
+    ``/proc/locks``: ``MAJ:MIN:INODE``, the device in hex), read without touching the locks:
+    probing them would make a worker skip the job it was about to take."""
+    try:
+        text = Path("/proc/locks").read_text()
+    except OSError:
+        return set()
+    held = set()
+    for line in text.splitlines():
+        fields = line.split()
+        if len(fields) > 5 and fields[1] == "FLOCK":
+            major, minor, inode = fields[5].split(":")
+            held.add((int(major, 16), int(minor, 16), int(inode)))
+    return held
+
+
+def is_held(lock: Path, held: set[tuple[int, int, int]]) -> bool:
+    try:
+        st = lock.stat()
+    except OSError:
+        return False
+    return (os.major(st.st_dev), os.minor(st.st_dev), st.st_ino) in held
+
+
+def queue_status(path: Path, state: Path, waiting_shown: int = 5) -> str:
+    """What a queue stands at, without running anything: the counts of done, running (a live
+    worker holds its lock) and waiting jobs, the running jobs, and the next waiting ones."""
+    done, running, waiting = [], [], []
+    held = held_locks()
+    for job in parse_queue(path):
+        lock = state / f"{job.key}.lock"
+        if job.done():
+            done.append(job)
+        elif is_held(lock, held):
+            running.append(job)
+        else:
+            waiting.append(job)
+    lines = [f"{path}: {len(done)} done, {len(running)} running, {len(waiting)} waiting"]
+    lines += [f"  running  line {j.line}: {j.outputs[0]}" for j in running]
+    lines += [f"  next     line {j.line}: {j.outputs[0]}" for j in waiting[:waiting_shown]]
+    if len(waiting) > waiting_shown:
+        lines.append(f"  ... and {len(waiting) - waiting_shown} more")
+    return "\n".join(lines)
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("queue", help="queue file: one 'RESULT :: COMMAND' per line")
     p.add_argument("--state", default="runs/queue", help="where the workers' lock files live")
@@ -156,6 +204,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="git-commit each finished job's result file(s) at once",
     )
     p.add_argument("--once", action="store_true", help="run one job, then stop")
+    p.add_argument(
+        "--status",
+        action="store_true",
+        help="print what is done, running and next, and run nothing",
+    )
 
 
 def main(args: argparse.Namespace) -> int:
@@ -163,6 +216,9 @@ def main(args: argparse.Namespace) -> int:
     if state.exists() and not state.is_dir():
         raise PeblError(f"--state {state}: not a directory")
     parse_queue(Path(args.queue))  # a malformed queue is refused before any job
+    if args.status:
+        print(queue_status(Path(args.queue), state))
+        return 0
     failures = run_queue(Path(args.queue), Path(args.state), args.commit, args.once)
     print(f"[queue] nothing left to take ({failures} failed)", file=sys.stderr)
     return 1 if failures else 0

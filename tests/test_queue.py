@@ -1,0 +1,46 @@
+"""pebl queue: jobs run in order until done, held jobs are left to their worker, --status."""
+
+from pathlib import Path
+
+from pebl.cli import main
+from pebl.experiments.queue import parse_queue, queue_status, run_queue, try_lock
+
+
+def write_queue(tmp_path: Path) -> Path:
+    q = tmp_path / "q.txt"
+    q.write_text(
+        "# a comment\n"
+        f"{tmp_path}/a.txt :: echo a >> {tmp_path}/order && touch {tmp_path}/a.txt\n"
+        f"{tmp_path}/b.txt :: echo b >> {tmp_path}/order && touch {tmp_path}/b.txt\n"
+        f"{tmp_path}/c.txt :: echo c >> {tmp_path}/order\n"  # never makes its result
+    )
+    return q
+
+
+def test_jobs_run_in_order_and_a_job_without_its_result_fails(tmp_path):
+    q = write_queue(tmp_path)
+    assert run_queue(q, tmp_path / "state", do_commit=False) == 1  # c ran, made nothing
+    assert (tmp_path / "order").read_text().split() == ["a", "b", "c"]
+    assert run_queue(q, tmp_path / "state", do_commit=False) == 1  # a, b done: only c again
+    assert (tmp_path / "order").read_text().split() == ["a", "b", "c", "c"]
+
+
+def test_a_job_held_by_another_worker_is_left_to_it_and_shown_running(tmp_path):
+    q = write_queue(tmp_path)
+    state = tmp_path / "state"
+    jobs = parse_queue(q)
+    with try_lock(state / f"{jobs[0].key}.lock") as held:
+        assert held
+        status = queue_status(q, state)
+        assert status.splitlines()[0].endswith("0 done, 1 running, 2 waiting")
+        assert f"running  line 2: {tmp_path}/a.txt" in status
+        run_queue(q, state, do_commit=False, once=True)  # takes b, not the held a
+    assert (tmp_path / "order").read_text().split() == ["b"]
+    assert queue_status(q, state).splitlines()[0].endswith("1 done, 0 running, 2 waiting")
+
+
+def test_status_runs_nothing(tmp_path, capsys):
+    q = write_queue(tmp_path)
+    assert main(["queue", str(q), "--state", str(tmp_path / "state"), "--status"]) == 0
+    assert "0 done, 0 running, 3 waiting" in capsys.readouterr().out
+    assert not (tmp_path / "order").exists() and not (tmp_path / "state").exists()
