@@ -44,3 +44,18 @@ def test_status_runs_nothing(tmp_path, capsys):
     assert main(["queue", str(q), "--state", str(tmp_path / "state"), "--status"]) == 0
     assert "0 done, 0 running, 3 waiting" in capsys.readouterr().out
     assert not (tmp_path / "order").exists() and not (tmp_path / "state").exists()
+
+
+def test_a_closed_stdout_ends_quietly(tmp_path):
+    """``pebl ... | head``: the reader leaves; no traceback, exit 141 (128 + SIGPIPE)."""
+    import subprocess
+    import sys
+
+    q = write_queue(tmp_path)
+    cmd = [sys.executable, "-m", "pebl.cli", "queue", str(q), "--state", str(tmp_path / "s")]
+    proc = subprocess.Popen(
+        [*cmd, "--status"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    proc.stdout.close()
+    err = proc.stderr.read()
+    assert proc.wait() == 141 and "Traceback" not in err

@@ -8,6 +8,7 @@ and exits with ``128 + signal`` (130, 143).
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Callable, Sequence
 from typing import Any, NoReturn
@@ -172,6 +173,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt as exc:  # SIGINT, and SIGTERM during training (Interrupted)
         print(f"pebl: {exc}" if str(exc) else "pebl: interrupted", file=sys.stderr)
         return int(getattr(exc, "exit_code", 130))
+    except BrokenPipeError:
+        # The reader of stdout left (``pebl ... | head``): stop quietly, as a shell tool does;
+        # stdout goes to /dev/null so the interpreter's final flush does not raise again.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141  # 128 + SIGPIPE
 
 
 if __name__ == "__main__":
