@@ -550,8 +550,7 @@ def read_algorithm(path: str | Path, device: str | torch.device = "cpu"):
             n_actions,
             kind == "discrete",
             "unknown",
-            name
-            in ("pebl_ddqn", "pebl_ddqn_frozen", "pebl_ddqn_support", "pebl_sac", "pebl_sac_bc"),
+            cls.name in ("pebl_ddqn", "pebl_sac"),  # the ensembles, named variants included
             None,
         )
     check_fits(

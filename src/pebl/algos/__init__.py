@@ -29,7 +29,10 @@ if TYPE_CHECKING:
 
 
 class AlgorithmClass(Protocol):
-    """An algorithm class as the registry calls it: (obs shape, actions, config, device)."""
+    """An algorithm class as the registry calls it: (obs shape, actions, config, device); its
+    ``name`` is the class's own (a named variant's registry name differs, its class's not)."""
+
+    name: str
 
     def __call__(
         self,

@@ -365,11 +365,13 @@ def _pessimism(results: Path) -> None:
     from pebl.io import atomic_path
 
     panels: dict[str, list[dict[str, np.ndarray]]] = {}
-    for path in sorted((results / "metrics").glob("*_pebl_sac*_seed*.csv")):
-        cell, _, algo_seed = path.stem.partition("_pebl_sac")
-        algo = "pebl_sac" + algo_seed.rpartition("_seed")[0]
-        if algo not in ("pebl_sac", *VARIANTS):
-            continue
+    files = [
+        (path, algo)
+        for algo in ("pebl_sac", *VARIANTS)
+        for path in sorted((results / "metrics").glob(f"*_{algo}_seed*.csv"))
+    ]
+    for path, algo in files:
+        cell = path.stem.split(f"_{algo}_seed")[0]
         with path.open() as f:
             rows = list(csv.DictReader(f))
         needed = (

@@ -45,10 +45,6 @@ def _by_label(rows: Iterable[dict]) -> dict[tuple[str, float, str], dict[int, di
     return out
 
 
-def _ci(values: Sequence[float]) -> tuple[float, float, float]:
-    return bootstrap_ci(list(values))
-
-
 def _overestimation(result: dict) -> float:
     over = result.get("overestimation") or {}
     value = over.get("mean")
@@ -77,14 +73,14 @@ def judge_cell(
     def returns(label: str) -> list[float]:
         return [float(runs[label][s]["return_mean"]) for s in seeds_used]
 
-    base = {b: _ci(returns(b)) for b in present}
+    base = {b: bootstrap_ci(returns(b)) for b in present}
     best = max(present, key=lambda b: base[b][0])
     best_mean, best_low, best_high = base[best]
-    ret, low, high = _ci(returns(improved))
-    over = _ci([_overestimation(runs[improved][s]) for s in seeds_used])
+    ret, low, high = bootstrap_ci(returns(improved))
+    over = bootstrap_ci([_overestimation(runs[improved][s]) for s in seeds_used])
     margin = tolerance * abs(best_mean)
     # paired over seeds (every learner of a cell and seed trains on the same data set)
-    diff = _ci([a - b for a, b in zip(returns(improved), returns(best), strict=True)])
+    diff = bootstrap_ci([a - b for a, b in zip(returns(improved), returns(best), strict=True)])
     one_seed = len(seeds_used) == 1
     entry: dict[str, Any] = {
         "seeds": seeds_used,
