@@ -190,7 +190,7 @@ print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6)
 @pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="a glibc allocator setting")
 def test_kept_freed_memory_does_not_grow_on_a_loop_of_large_blocks():
     """Blocks above the mmap threshold are mapped and returned; with the threshold at 256 MB
-    this loop peaked at 3.1 GB and grew by ~120 MB a chunk (6 GB after 40), at 32 MB 0.63 GB."""
+    this loop peaked at 3.1 GB (6.0 GB over 40 chunks); at 32 MB at 0.62 GB (0.63 over 40)."""
     import subprocess
     import sys
 
