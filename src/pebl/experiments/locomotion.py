@@ -24,6 +24,7 @@ from typing import Any
 
 from pebl.errors import PeblError
 from pebl.experiments.grid import Grid, name_list, speed_label
+from pebl.experiments.locomotion_criteria import write_criteria
 from pebl.experiments.stats import bootstrap_ci
 
 TASKS = ("halfcheetah", "hopper", "walker2d")
@@ -208,8 +209,9 @@ def _cell(r: dict) -> tuple[str, str]:
 
 
 def aggregate(results: Path) -> dict:
-    """``summary.json``, ``summary.md`` (beside Table 7.2 and the anchors), ``curves.png`` and,
-    where PEBL SAC or ``pebl_sac_bc`` ran, ``pessimism.png`` and ``pessimism.md``."""
+    """``summary.json``, ``summary.md`` (beside Table 7.2 and the anchors), ``curves.png``;
+    where PEBL SAC or ``pebl_sac_bc`` ran, ``pessimism.png`` and ``pessimism.md``; where
+    ``pebl_sac_bc`` ran, its expert-data test ``criteria.md`` (``locomotion_criteria``)."""
     from pebl.io import atomic_path, write_json
 
     rows = [json.loads(p.read_text()) for p in sorted((results / "runs").glob("*.json"))]
@@ -243,7 +245,8 @@ def aggregate(results: Path) -> dict:
         tmp.write_text(summary_table(summary))
     _curves(rows, results)
     _pessimism(results)
-    return {"cells": len(summary), "runs": len(rows)}
+    judged = write_criteria(rows, results)
+    return {"cells": len(summary), "runs": len(rows), "criteria": judged}
 
 
 def summary_table(summary: list[dict]) -> str:

@@ -1,0 +1,187 @@
+"""The behaviour-cloned PEBL SAC against the expert-data goal, task by task (``criteria.md``).
+
+What the locomotion issue's item 5 asks of the variant (``pebl_sac_bc``), per task, mean over
+seeds:
+
+* **expert**: normalised score >= ``EXPERT_GOAL`` (95);
+* **medium**: no drop against PEBL SAC on the same data and seed: the variant's score >= PEBL
+  SAC's minus ``TOLERANCE`` (5 %) of PEBL SAC's size (the MinAtar test's margin).
+
+The thesis's PEBL SAC collapses on expert data (Table 7.2: 3.6 / 2.5 / 3.9 on halfcheetah /
+hopper / walker2d), so each expert row also gives PEBL SAC's own score: whether pebl reproduces
+the collapse.
+
+The variant was chosen on development cells (``DEV_CELLS``: hopper medium and expert at seed
+0, where its weight, fixed beforehand at TD3+BC's published value, was first run); every other
+(task, seed) is a cell it was not chosen on. The table is written three times: development
+cells, the cells it was not chosen on, and all seeds. Intervals are ``stats.bootstrap_ci`` over
+seeds (two seeds: their two values); the medium test uses the paired (same data set and seed)
+difference. A verdict is *unsettled* when one seed ran or its interval reaches across the line.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+from pebl.experiments.stats import bootstrap_ci
+
+VARIANT = "pebl_sac_bc"
+BASE = "pebl_sac"
+DEV_CELLS = frozenset({("hopper", 0)})  # (task, seed): both of its kinds
+EXPERT_GOAL = 95.0
+TOLERANCE = 0.05  # of PEBL SAC's |medium score|
+
+
+def _task_kind(r: dict) -> tuple[str, str]:
+    return r["env"].partition(":")[2], r.get("kind") or r["dataset"].get("kind")
+
+
+def _scores(rows: Iterable[dict]) -> dict[tuple[str, str, str], dict[int, float]]:
+    """(task, kind, algo) -> seed -> final normalised score."""
+    out: dict[tuple[str, str, str], dict[int, float]] = {}
+    for r in rows:
+        task, kind = _task_kind(r)
+        out.setdefault((task, kind, r["algo"]), {})[int(r["seed"])] = float(r["normalized_score"])
+    return out
+
+
+def _role(task: str, seeds: Iterable[int]) -> str:
+    dev = {(task, s) in DEV_CELLS for s in seeds}
+    return "mixed" if len(dev) > 1 else ("development" if dev == {True} else "held out")
+
+
+def judge_expert(variant: dict[int, float], base: dict[int, float], seeds: set[int]) -> dict | None:
+    """The expert verdict over the variant's seeds among ``seeds``; None when it has none."""
+    used = sorted(seeds & set(variant))
+    if not used:
+        return None
+    score = bootstrap_ci([variant[s] for s in used])
+    base_seeds = [s for s in used if s in base]
+    return {
+        "seeds": used,
+        "score": list(score),
+        "holds": score[0] >= EXPERT_GOAL,
+        "unsettled": len(used) == 1 or score[1] < EXPERT_GOAL <= score[2],
+        "base_seeds": base_seeds,
+        "base_score": list(bootstrap_ci([base[s] for s in base_seeds])) if base_seeds else None,
+    }
+
+
+def judge_medium(variant: dict[int, float], base: dict[int, float], seeds: set[int]) -> dict | None:
+    """The medium verdict over the seeds among ``seeds`` both learners have; None when none."""
+    used = sorted(seeds & set(variant) & set(base))
+    if not used:
+        return None
+    score = bootstrap_ci([variant[s] for s in used])
+    base_score = bootstrap_ci([base[s] for s in used])
+    diff = bootstrap_ci([variant[s] - base[s] for s in used])
+    margin = TOLERANCE * abs(base_score[0])
+    return {
+        "seeds": used,
+        "score": list(score),
+        "base_score": list(base_score),
+        "difference": list(diff),
+        "threshold": base_score[0] - margin,
+        "holds": diff[0] >= -margin,
+        "unsettled": len(used) == 1 or diff[1] < -margin <= diff[2],
+    }
+
+
+def criteria(rows: Sequence[dict]) -> dict[str, list[dict]]:
+    """The three tables (``development``, ``held_out``, ``all_seeds``), each a list of
+    ``{task, kind, role, ...verdict}`` sorted by task, expert before medium."""
+    scores = _scores(rows)
+    tasks = sorted({task for task, _, algo in scores if algo == VARIANT})
+    out: dict[str, list[dict]] = {"development": [], "held_out": [], "all_seeds": []}
+    for task in tasks:
+        for kind, judge in (("expert", judge_expert), ("medium", judge_medium)):
+            variant = scores.get((task, kind, VARIANT), {})
+            base = scores.get((task, kind, BASE), {})
+            seeds = set(variant) | set(base)
+            dev = {s for s in seeds if (task, s) in DEV_CELLS}
+            for table, subset in (
+                ("development", dev),
+                ("held_out", seeds - dev),
+                ("all_seeds", seeds),
+            ):
+                verdict = judge(variant, base, subset) if subset else None
+                if verdict is not None:
+                    role = _role(task, verdict["seeds"])
+                    out[table].append({"task": task, "kind": kind, "role": role, **verdict})
+    return out
+
+
+def _interval(v: Sequence[float] | None) -> str:
+    if v is None:
+        return "—"
+    mean, low, high = v
+    return f"{mean:.1f}" if low == high else f"{mean:.1f} [{low:.1f}, {high:.1f}]"
+
+
+def _verdict(c: dict) -> str:
+    return ("yes" if c["holds"] else "**no**") + (" (unsettled)" if c["unsettled"] else "")
+
+
+def _table(cells: list[dict]) -> list[str]:
+    lines = [
+        "| task | data | seeds | role | PEBL SAC+BC | PEBL SAC | test | holds |",
+        "|---|---|---|---|---:|---:|---|:---:|",
+    ]
+    for c in cells:
+        if c["kind"] == "expert":
+            test = f"≥ {EXPERT_GOAL:g}"
+        else:
+            test = f"≥ {c['threshold']:.1f} (paired difference {_interval(c['difference'])})"
+        lines.append(
+            f"| {c['task']} | {c['kind']} | {','.join(map(str, c['seeds']))} | {c['role']} | "
+            f"{_interval(c['score'])} | {_interval(c['base_score'])} | {test} | {_verdict(c)} |"
+        )
+    return lines
+
+
+def criteria_markdown(tables: dict[str, list[dict]], steps: Sequence[int]) -> str:
+    steps_text = "/".join(f"{s:,}".replace(",", " ") for s in steps) or "?"
+    lines = [
+        f"# PEBL SAC+BC ({VARIANT}) against the expert-data goal, {steps_text} gradient steps",
+        "",
+        "Written by `pebl plot locomotion` (`src/pebl/experiments/locomotion_criteria.py`).",
+        "Per task, mean over seeds of the final normalised score: on expert data",
+        f"≥ {EXPERT_GOAL:g}; on medium data no drop against PEBL SAC (the paired difference",
+        f"≥ −{TOLERANCE:.0%} of PEBL SAC's score). PEBL SAC's own expert score shows whether",
+        "the thesis's collapse (Table 7.2: 3.6 / 2.5 / 3.9) appears. Intervals: bootstrap over",
+        "seeds (two seeds: their two values). *(unsettled)*: one seed, or the interval across",
+        "the line.",
+        "",
+    ]
+    sections = (
+        ("development", "Development cells (hopper, seed 0: where the variant was chosen)"),
+        ("held_out", "Cells the variant was not chosen on (every other task and seed)"),
+        ("all_seeds", "All seeds"),
+    )
+    for key, title in sections:
+        lines += [f"## {title}", ""]
+        lines += _table(tables[key]) if tables[key] else ["No cell has results yet."]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def write_criteria(rows: Sequence[dict], results: Path) -> int:
+    """``criteria.md`` / ``criteria.json`` under ``results``; returns the number of cells in
+    the all-seeds table. Where no variant run exists, stale files are removed."""
+    from pebl.io import atomic_path, write_json
+
+    tables = criteria(rows)
+    md, js = results / "criteria.md", results / "criteria.json"
+    if not tables["all_seeds"]:
+        md.unlink(missing_ok=True)
+        js.unlink(missing_ok=True)
+        return 0
+    steps = sorted({int(r["gradient_steps"]) for r in rows if r["algo"] in (VARIANT, BASE)})
+    write_json(js, {"gradient_steps": steps, **tables})
+    with atomic_path(md) as tmp:
+        tmp.write_text(criteria_markdown(tables, steps))
+    return len(tables["all_seeds"])
+
+
+__all__ = ["criteria", "judge_expert", "judge_medium", "write_criteria"]
