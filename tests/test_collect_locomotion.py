@@ -63,6 +63,11 @@ def test_killed_run_resumes_bit_for_bit(tmp_path, monkeypatch):
         {k: v for k, v in h.items() if k != "elapsed_s"}
         for h in json.loads((tmp_path / "b" / "history.json").read_text())
     ]
+    # the killed run's log, cut back to its checkpoint and continued, is the straight one's
+    metrics_a = (tmp_path / "a" / "metrics.csv").read_text()
+    assert metrics_a == (tmp_path / "b" / "metrics.csv").read_text()
+    assert metrics_a.count("\n") == 1 + (TINY.total_steps - TINY.random_steps) // TINY.log_every
+    assert len(list((tmp_path / "b" / "tb").glob("events.out.tfevents.*"))) == 2
 
 
 def test_buffer_separates_timeouts_from_terminals(tmp_path):

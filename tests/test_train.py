@@ -342,3 +342,17 @@ def test_a_resume_within_the_same_second_keeps_the_earlier_events(tmp_path):
     second.close()
     events = sorted((tmp_path / "tb").glob("events.out.tfevents.*"))
     assert len(events) == 2 and all(e.stat().st_size > 0 for e in events)
+
+
+def test_a_metrics_file_that_is_not_a_runs_is_one_line_error(tmp_path):
+    from pebl.errors import PeblError
+    from pebl.trainlog import CsvLog
+
+    path = tmp_path / "metrics.csv"
+    path.write_text("a,b\n1,2\n")
+    with pytest.raises(PeblError, match="metrics.csv: not the run's metrics"):
+        CsvLog(path, 10)
+    path.write_text("step,loss\nten,1.0\n")
+    with pytest.raises(PeblError, match="not the run's metrics"):
+        CsvLog(path, 10)
+    assert path.read_text() == "step,loss\nten,1.0\n"  # refused, not rewritten

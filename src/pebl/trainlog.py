@@ -1,7 +1,9 @@
-"""A training run's logs: ``metrics.csv`` and, optionally, TensorBoard (``tb/``).
+"""A training run's logs: ``metrics.csv`` and, optionally, TensorBoard (``tb/``); used by
+``pebl train`` and the online SAC collector (``pebl train-expert --env mujoco:...``).
 
 Both are resumed with the run: rows and events after the checkpoint's step are dropped, so a
-run killed and resumed logs what an uninterrupted run logs.
+run killed and resumed logs what an uninterrupted run logs. A ``metrics.csv`` that is not a
+run's (no integer ``step`` column) is refused in one line.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from pebl.errors import PeblError
 from pebl.io import atomic_path, writing
 
 
@@ -22,14 +25,18 @@ class CsvLog:
         self.path = path
         self.fields: list[str] | None = None
         if path.exists():
-            with path.open() as f:
-                rows = list(csv.DictReader(f))
-            # A row cut short by a kill has missing fields: drop it with the rows after resume.
-            kept = [
-                r
-                for r in rows
-                if None not in r.values() and r["step"] and int(r["step"]) <= resume_step
-            ]
+            try:
+                with path.open() as f:
+                    rows = list(csv.DictReader(f))
+                # A row cut short by a kill has missing fields: drop it with the rows after
+                # resume.
+                kept = [
+                    r
+                    for r in rows
+                    if None not in r.values() and r["step"] and int(r["step"]) <= resume_step
+                ]
+            except (KeyError, TypeError, ValueError, UnicodeDecodeError, csv.Error):
+                raise PeblError(f"{path}: not the run's metrics (a 'step' column)") from None
             self.fields = list(rows[0].keys()) if rows else None
             with atomic_path(path) as tmp, tmp.open("w", newline="") as f:
                 if self.fields:

@@ -26,9 +26,10 @@ replaying the logged actions through the environment (MuJoCo is deterministic: t
 rewards must match the logged ones, or the resume is refused), so the run continues bit for bit
 as if never stopped. The same replay regenerates medium-replay, from ``medium_replay.npz``:
 the log's prefix up to the medium snapshot, written when the run ends, small enough to commit.
-``history.json`` is the learning curve; ``metrics.csv`` the training metrics; ``snapshots/``
-the actors evaluated inside ``snapshot_window`` (fractions of D4RL's expert reference return),
-where the medium policy is chosen from, and every actor evaluated in the last
+``history.json`` is the learning curve; ``metrics.csv`` and ``tb/`` (TensorBoard) the training
+metrics (``pebl.trainlog``, as ``pebl train`` writes them); ``snapshots/`` the actors evaluated
+inside ``snapshot_window`` (fractions of D4RL's expert reference return), where the medium
+policy is chosen from, and every actor evaluated in the last
 ``1 - CANDIDATES_FROM`` of the run (the expert's candidates).
 
 The expert is chosen, not just the last actor. Online SAC's 10-episode evaluations swing by a
@@ -44,7 +45,6 @@ third of the chosen expert's re-evaluated return.
 
 from __future__ import annotations
 
-import csv
 import json
 import time
 from dataclasses import asdict, dataclass
@@ -60,6 +60,7 @@ from pebl.envs.locomotion import TASKS, gym_id, locomotion_dims, make_locomotion
 from pebl.errors import PeblError
 from pebl.io import atomic_path, load_torch, save_torch, write_json
 from pebl.speed import SpeedOptions
+from pebl.trainlog import TrainingLog
 
 KIND = "pebl-sac-online"
 CANDIDATES_FROM = 0.8  # the actors evaluated in the last 20 % of the run are expert candidates
@@ -388,23 +389,9 @@ def train_online_sac(
             },
         )
 
-    metrics_path = run_dir / "metrics.csv"
-    metrics_rows: list[dict] = []
-    if metrics_path.exists():  # the rows up to the checkpoint (a resumed run redoes the rest,
-        with metrics_path.open() as f:  # identically)
-            try:
-                metrics_rows = [r for r in csv.DictReader(f) if int(r["step"]) <= step]
-            except (KeyError, TypeError, ValueError, csv.Error):
-                raise PeblError(
-                    f"{metrics_path}: not the run's metrics (a 'step' column)"
-                ) from None
-
-    def write_metrics() -> None:
-        if metrics_rows:
-            with atomic_path(metrics_path) as tmp, tmp.open("w", newline="") as f:
-                writer = csv.DictWriter(f, fieldnames=list(metrics_rows[-1]))
-                writer.writeheader()
-                writer.writerows(metrics_rows)
+    # metrics.csv and tb/, both cut back to the checkpoint (a resumed run redoes the rest,
+    # identically)
+    log = TrainingLog(run_dir, step, tensorboard=True)
 
     def reset():
         seeds.append(int(torch.randint(2**31 - 1, (1,), generator=explore_gen)))
@@ -441,7 +428,7 @@ def train_online_sac(
         if step > cfg.random_steps:
             metrics = algo.update(buffer.sample(cfg.batch_size, sample_gen))
             if step % cfg.log_every == 0:
-                metrics_rows.append({"step": step, **{k: float(v) for k, v in metrics.items()}})
+                log.train(step, {k: float(v) for k, v in metrics.items()})
         if step % cfg.eval_every == 0 or step == cfg.total_steps:
             returns = evaluate_policy(
                 algo.actor, cfg.task, cfg.eval_episodes, seed=1_000_000 + step
@@ -466,22 +453,21 @@ def train_online_sac(
                     cfg,
                     {"step": step, "eval": history[-1]},
                 )
+            log.returns(step, history[-1]["eval_return_mean"])
             bar.write(json.dumps(history[-1]))
             write_json(run_dir / "history.json", history)
-            write_metrics()
         if term or trunc:
             episode_returns.append(ep_return)
             if step >= next_checkpoint:  # before the reset: a resumed run draws its seed anew
                 checkpoint()
-                write_metrics()
                 next_checkpoint = (step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
             obs, ep_return = reset(), 0.0
         bar.update(1)
     bar.close()
+    log.close()
     if ended:
         seeds.pop()  # the reset after the last step started no logged episode
     checkpoint()
-    write_metrics()
     save_policy(
         run_dir / "final.pt",
         algo.actor.state_dict(),
