@@ -124,3 +124,30 @@ def test_ablation_tag_keeps_runs_apart_and_refuses_untagged_overrides(
     assert result["tag"] == "beta0" and result["config"]["prior_scale"] == 0.0
     summary = json.loads((tmp_path / "results" / "summary.json").read_text())
     assert [e["algo"] for e in summary] == ["pebl_ddqn-beta0"]
+
+
+def test_the_time_estimate_uses_this_cpus_runs_and_names_the_algorithms_never_run(
+    tmp_path, monkeypatch
+):
+    from pebl.experiments import runner
+
+    runs = tmp_path / "results" / "minatar" / "small" / "runs"
+    runs.mkdir(parents=True)
+    for i, (cpu, seconds) in enumerate((("fast cpu", 100.0), ("slow cpu", 400.0))):
+        record = {
+            "algo": "ddqn",
+            "gradient_steps": 1000,
+            "wall_time_s": seconds,
+            "machine": {"cpu": cpu},
+        }
+        (runs / f"r{i}.json").write_text(json.dumps(record))
+    (runs / "broken.json").write_text("{")  # skipped, not an error
+    monkeypatch.chdir(tmp_path)
+    assert runner.seconds_per_step("minatar", "slow cpu") == {"ddqn": 0.4}
+    assert runner.seconds_per_step("minatar", "another cpu") == {"ddqn": 0.25}  # every run's
+    monkeypatch.setattr("pebl.provenance.cpu_model", lambda: "slow cpu")
+    plan = [(tmp_path / "a.json", "ddqn", 9000), (tmp_path / "b.json", "bcq", 1000)]
+    line = runner.describe_plan("minatar", plan)
+    hours = (0.4 * 9000 + runner.FALLBACK_SECONDS_PER_STEP * 1000) / 3600
+    assert f"2 runs, 0 done, 2 to run: about {hours:.1f} hours" in line
+    assert "bcq not run yet" in line and "ddqn not run" not in line

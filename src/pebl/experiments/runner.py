@@ -6,7 +6,8 @@ what this project's 2-core machines run, ``tiny`` = smoke tests; its options, ru
 aggregation).
 
 Before any run starts, ``pebl experiment`` prints the grid's size and an estimate of its time
-(from the wall times of the result files already under ``results/<name>/``). Without
+(from the wall times of the result files already under ``results/<name>/``, this CPU model's
+where an algorithm has some; an algorithm with none is named and a rate assumed). Without
 ``--profile`` it prints that plan for the thesis protocol and stops: a days-long grid is never
 started by default.
 """
@@ -89,30 +90,46 @@ def experiment_arguments(p: argparse.ArgumentParser) -> None:
         q.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
-def seconds_per_step(name: str) -> dict[str, float]:
+def seconds_per_step(name: str, cpu: str | None = None) -> dict[str, float]:
     """Median wall time per gradient step of each algorithm over the result files committed
-    under ``results/<name>/`` (every profile: the estimate of a new grid's time)."""
+    under ``results/<name>/`` (every profile: the estimate of a new grid's time). With ``cpu``,
+    an algorithm's runs on that CPU model alone where it has any (machines differ by ~2x)."""
     import statistics
 
-    times: dict[str, list[float]] = {}
+    here: dict[str, list[float]] = {}
+    anywhere: dict[str, list[float]] = {}
     for path in Path("results", name).glob("*/runs/*.json"):
         try:
             r = json.loads(path.read_text())
-            times.setdefault(r["algo"], []).append(float(r["wall_time_s"]) / r["gradient_steps"])
-        except (ValueError, KeyError, TypeError, ZeroDivisionError):
+            per_step = float(r["wall_time_s"]) / r["gradient_steps"]
+            run_cpu = (r.get("machine") or {}).get("cpu")
+        except (ValueError, KeyError, TypeError, ZeroDivisionError, AttributeError):
             continue
-    return {algo: statistics.median(t) for algo, t in times.items()}
+        anywhere.setdefault(r["algo"], []).append(per_step)
+        if cpu is not None and run_cpu == cpu:
+            here.setdefault(r["algo"], []).append(per_step)
+    return {algo: statistics.median(here.get(algo) or t) for algo, t in anywhere.items()}
 
 
 def describe_plan(name: str, runs: list[tuple[Path, str, int]]) -> str:
-    """One line: how many runs, how many are done, and the estimated time of the rest."""
-    rates = seconds_per_step(name)
+    """One line: how many runs, how many are done, and the estimated time of the rest (from
+    this CPU's runs where an algorithm has some; an algorithm never run is named, with the
+    rate assumed for it)."""
+    from pebl.provenance import cpu_model
+
+    rates = seconds_per_step(name, cpu_model())
     left = [(algo, steps) for path, algo, steps in runs if not path.exists()]
     hours = sum(rates.get(algo, FALLBACK_SECONDS_PER_STEP) * steps for algo, steps in left) / 3600
+    unmeasured = sorted({algo for algo, _ in left if algo not in rates})
+    guess = (
+        f"; {', '.join(unmeasured)} not run yet: {FALLBACK_SECONDS_PER_STEP} s a step assumed"
+        if unmeasured
+        else ""
+    )
     return (
         f"{len(runs)} runs, {len(runs) - len(left)} done, {len(left)} to run: about "
         f"{hours:.1f} hours one after another on this machine (estimate from the wall "
-        f"times in results/{name}/)"
+        f"times in results/{name}/{guess})"
     )
 
 
