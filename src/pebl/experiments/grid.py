@@ -213,6 +213,12 @@ class GridProfile(Protocol):
 CellT = TypeVar("CellT")
 ProfileT = TypeVar("ProfileT", bound=GridProfile)
 
+
+def run_label(result: dict) -> str:
+    """The label a result is tabled under: ``algo``, or ``algo-tag`` for a tagged ablation."""
+    return f"{result['algo']}-{result['tag']}" if result.get("tag") else result["algo"]
+
+
 #: an ablation's ``--tag``: it becomes part of file names, table rows and figure labels
 TAG_PATTERN = r"[A-Za-z0-9][A-Za-z0-9.=+]*"
 

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from pebl.errors import PeblError
-from pebl.experiments.grid import Grid, float_list, name_list, speed_label
+from pebl.experiments.grid import Grid, float_list, name_list, run_label, speed_label
 from pebl.experiments.minatar_criteria import write_criteria
 from pebl.experiments.stats import bootstrap_ci
 
@@ -78,11 +78,6 @@ def data_seed(seed: int, epsilon: float) -> int:
 def run_name(game: str, algo: str, epsilon: float, seed: int) -> str:
     """``algo`` is the run's label: the algorithm, or ``<algo>-<tag>`` for an ablation."""
     return f"{game}_{algo}_eps{epsilon:g}_seed{seed}"
-
-
-def run_label(result: dict) -> str:
-    """The label a result is tabled under: ``algo``, or ``algo-tag`` for a tagged ablation."""
-    return f"{result['algo']}-{result['tag']}" if result.get("tag") else result["algo"]
 
 
 class MinAtarGrid(Grid[tuple[str, float], Profile]):

@@ -25,6 +25,7 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
+from pebl.experiments.grid import run_label
 from pebl.experiments.stats import bootstrap_ci
 
 IMPROVED = "pebl_ddqn_support"
@@ -36,8 +37,6 @@ TOLERANCE = 0.05  # of the best baseline's |return|
 
 
 def _by_label(rows: Iterable[dict]) -> dict[tuple[str, float, str], dict[int, dict]]:
-    from pebl.experiments.minatar import run_label
-
     out: dict[tuple[str, float, str], dict[int, dict]] = {}
     for r in rows:
         key = (r["env"].partition(":")[2], float(r["dataset"]["epsilon"]), run_label(r))
