@@ -23,13 +23,15 @@ def one_line_error(proc):
     return lines[0]
 
 
-@pytest.mark.slow
-def test_help_on_every_command():
-    assert run_cli("--help").returncode == 0
+def test_help_on_every_command(capsys):
+    proc = run_cli("--help")  # the real entry point once; each command's parser in-process
+    assert proc.returncode == 0 and "usage:" in proc.stdout
     for name, _, _ in COMMANDS:
-        proc = run_cli(name, "--help")
-        assert proc.returncode == 0, (name, proc.stderr)
-        assert "usage:" in proc.stdout
+        with pytest.raises(SystemExit) as exit_info:
+            main([name, "--help"])
+        out, err = capsys.readouterr()
+        assert exit_info.value.code == 0, (name, err)
+        assert out.startswith("usage: pebl " + name), name
 
 
 @pytest.mark.slow
