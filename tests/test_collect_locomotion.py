@@ -70,7 +70,8 @@ def test_killed_run_resumes_bit_for_bit(tmp_path, monkeypatch):
     assert len(list((tmp_path / "b" / "tb").glob("events.out.tfevents.*"))) == 2
 
 
-def test_buffer_separates_timeouts_from_terminals(tmp_path):
+def test_buffer_separates_timeouts_from_terminals(tmp_path, monkeypatch):
+    monkeypatch.setattr(sac_online, "SELECT_EPISODES", 2)  # the expert's choice is not tested here
     cfg = OnlineSACConfig(
         task="halfcheetah",
         total_steps=1200,
