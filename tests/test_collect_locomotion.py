@@ -32,21 +32,23 @@ TINY = OnlineSACConfig(
 def test_killed_run_resumes_bit_for_bit(tmp_path, monkeypatch):
     straight = train_online_sac(TINY, tmp_path / "a", progress=False)
 
-    real_save = sac_online.save_torch
-    calls = {"n": 0}
+    real_evaluate = sac_online.evaluate_policy
 
-    def save_then_die(path, obj):
-        real_save(path, obj)
-        if "algo" in obj:  # a checkpoint: die right after the first one, as a SIGKILL would
-            calls["n"] += 1
+    def die_at_step_600(actor, task, episodes, seed):
+        # after the first checkpoint (the first episode end from step 300) and the metrics
+        # rows logged since, as a SIGKILL would: that work is lost and redone on resume
+        if seed == 1_000_000 + 600:
             raise KeyboardInterrupt
+        return real_evaluate(actor, task, episodes, seed=seed)
 
-    monkeypatch.setattr(sac_online, "save_torch", save_then_die)
+    monkeypatch.setattr(sac_online, "evaluate_policy", die_at_step_600)
     with pytest.raises(KeyboardInterrupt):
         train_online_sac(TINY, tmp_path / "b", progress=False)
-    monkeypatch.setattr(sac_online, "save_torch", real_save)
+    monkeypatch.setattr(sac_online, "evaluate_policy", real_evaluate)
     partial = load_torch(tmp_path / "b" / "state.pt")
-    assert 300 <= int(partial["step"]) < TINY.total_steps
+    assert 300 <= int(partial["step"]) < 600
+    logged = (tmp_path / "b" / "metrics.csv").read_text().splitlines()[1:]
+    assert int(logged[-1].split(",")[0]) == 600 > int(partial["step"])  # rows past it exist
     resumed = train_online_sac(TINY, tmp_path / "b", progress=False)
 
     a, b = load_torch(straight), load_torch(resumed)

@@ -142,6 +142,7 @@ def test_the_time_estimate_uses_this_cpus_runs_and_names_the_algorithms_never_ru
         }
         (runs / f"r{i}.json").write_text(json.dumps(record))
     (runs / "broken.json").write_text("{")  # skipped, not an error
+    (runs / "no_algo.json").write_text(json.dumps({"gradient_steps": 1, "wall_time_s": 1.0}))
     monkeypatch.chdir(tmp_path)
     assert runner.seconds_per_step("minatar", "slow cpu") == {"ddqn": 0.4}
     assert runner.seconds_per_step("minatar", "another cpu") == {"ddqn": 0.25}  # every run's

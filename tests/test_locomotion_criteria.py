@@ -34,9 +34,11 @@ def cell(tables, table, task, kind):
 
 
 def test_expert_goal_holds_at_95_and_fails_below():
-    tables = criteria(rows(expert=(95.0, 96.0)))
+    tables = criteria(rows(expert=(95.5, 96.5)))
     expert = cell(tables, "all_seeds", "hopper", "expert")
-    assert expert["holds"] and expert["score"][0] == 95.5 and not expert["unsettled"]
+    assert expert["holds"] and expert["score"][0] == 96.0 and not expert["unsettled"]
+    touching = cell(criteria(rows(expert=(95.0, 96.0))), "all_seeds", "hopper", "expert")
+    assert touching["holds"] and touching["unsettled"]  # a seed on the line: as MinAtar's test
     assert expert["base_score"][0] == 3.0  # PEBL SAC's own expert score beside it
     failing = cell(criteria(rows(expert=(80.0, 99.0))), "all_seeds", "hopper", "expert")
     assert failing["score"][0] == 89.5 < EXPERT_GOAL and not failing["holds"]
@@ -81,3 +83,17 @@ def test_files_are_written_and_removed_when_no_variant_ran(tmp_path):
     only_base = [r for r in rows() if r["algo"] == "pebl_sac"]
     assert write_criteria(only_base, tmp_path) == 0
     assert not (tmp_path / "criteria.md").exists() and not (tmp_path / "criteria.json").exists()
+
+
+def test_a_run_without_a_normalised_score_fails_unsettled_and_pebl_sacs_seeds_are_named():
+    expert_seed_1 = {"kind": "expert", "seed": 1}
+    data = [r for r in rows() if {**r, "algo": "pebl_sac", **expert_seed_1} != r]
+    for r in data:
+        if r["algo"] == "pebl_sac_bc" and r.items() >= expert_seed_1.items():
+            r["normalized_score"] = None  # its return was not finite
+    expert = cell(criteria(data), "all_seeds", "hopper", "expert")
+    assert not expert["holds"] and expert["unsettled"]
+    assert expert["seeds"] == [0, 1] and expert["base_seeds"] == [0]
+    from pebl.experiments.locomotion_criteria import criteria_markdown
+
+    assert "| 3.0 (seeds 0) |" in criteria_markdown(criteria(data), [50_000])

@@ -352,7 +352,14 @@ def test_a_metrics_file_that_is_not_a_runs_is_one_line_error(tmp_path):
     path.write_text("a,b\n1,2\n")
     with pytest.raises(PeblError, match="metrics.csv: not the run's metrics"):
         CsvLog(path, 10)
+    for foreign in ("a,b\n", "a,b\n1\n", "step,loss\n5,1.0,7\n"):  # no step; a row too long
+        path.write_text(foreign)
+        with pytest.raises(PeblError, match="not the run's metrics"):
+            CsvLog(path, 10)
     path.write_text("step,loss\nten,1.0\n")
     with pytest.raises(PeblError, match="not the run's metrics"):
         CsvLog(path, 10)
     assert path.read_text() == "step,loss\nten,1.0\n"  # refused, not rewritten
+    path.write_text("step,loss\n5,1.0\n20,0.5\n8")  # a row after the resume step; one cut short
+    CsvLog(path, 10)
+    assert path.read_text().splitlines() == ["step,loss", "5,1.0"]

@@ -27,7 +27,11 @@ class CsvLog:
         if path.exists():
             try:
                 with path.open() as f:
-                    rows = list(csv.DictReader(f))
+                    reader = csv.DictReader(f)
+                    rows = list(reader)
+                    fields = reader.fieldnames or []
+                if fields and "step" not in fields or any(None in r for r in rows):
+                    raise ValueError  # no step column, or a row longer than the header
                 # A row cut short by a kill has missing fields: drop it with the rows after
                 # resume.
                 kept = [

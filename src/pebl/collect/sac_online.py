@@ -391,7 +391,7 @@ def train_online_sac(
 
     # metrics.csv and tb/, both cut back to the checkpoint (a resumed run redoes the rest,
     # identically)
-    log = TrainingLog(run_dir, step, tensorboard=True)
+    log = TrainingLog(run_dir, step, tensorboard=step < cfg.total_steps)
 
     def reset():
         seeds.append(int(torch.randint(2**31 - 1, (1,), generator=explore_gen)))

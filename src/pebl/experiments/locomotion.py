@@ -211,7 +211,8 @@ def _cell(r: dict) -> tuple[str, str]:
 def aggregate(results: Path) -> dict:
     """``summary.json``, ``summary.md`` (beside Table 7.2 and the anchors), ``curves.png``;
     where PEBL SAC or ``pebl_sac_bc`` ran, ``pessimism.png`` and ``pessimism.md``; where
-    ``pebl_sac_bc`` ran, its expert-data test ``criteria.md`` (``locomotion_criteria``)."""
+    ``pebl_sac_bc`` ran, its expert-data test ``criteria.md`` / ``criteria.json``
+    (``locomotion_criteria``)."""
     from pebl.io import atomic_path, write_json
 
     rows = [json.loads(p.read_text()) for p in sorted((results / "runs").glob("*.json"))]

@@ -16,7 +16,9 @@ The variant was chosen on development cells (``DEV_CELLS``: hopper medium and ex
 (task, seed) is a cell it was not chosen on. The table is written three times: development
 cells, the cells it was not chosen on, and all seeds. Intervals are ``stats.bootstrap_ci`` over
 seeds (two seeds: their two values); the medium test uses the paired (same data set and seed)
-difference. A verdict is *unsettled* when one seed ran or its interval reaches across the line.
+difference. A verdict is *unsettled* when one seed ran, its interval reaches the line, or a
+score is missing (a run whose return was not finite has no normalised score: NaN here). PEBL
+SAC's expert score is over the variant's seeds it has, named where fewer.
 """
 
 from __future__ import annotations
@@ -42,8 +44,17 @@ def _scores(rows: Iterable[dict]) -> dict[tuple[str, str, str], dict[int, float]
     out: dict[tuple[str, str, str], dict[int, float]] = {}
     for r in rows:
         task, kind = _task_kind(r)
-        out.setdefault((task, kind, r["algo"]), {})[int(r["seed"])] = float(r["normalized_score"])
+        score = r.get("normalized_score")  # None where the return was not finite
+        out.setdefault((task, kind, r["algo"]), {})[int(r["seed"])] = (
+            float("nan") if score is None else float(score)
+        )
     return out
+
+
+def _unsettled(interval: Sequence[float], line: float, seeds: int) -> bool:
+    """One seed, an interval reaching to or across ``line``, or a missing (NaN) score."""
+    _, low, high = interval
+    return seeds == 1 or not (low > line or high < line)
 
 
 def _role(task: str, seeds: Iterable[int]) -> str:
@@ -61,8 +72,8 @@ def judge_expert(variant: dict[int, float], base: dict[int, float], seeds: set[i
     return {
         "seeds": used,
         "score": list(score),
-        "holds": score[0] >= EXPERT_GOAL,
-        "unsettled": len(used) == 1 or score[1] < EXPERT_GOAL <= score[2],
+        "holds": score[0] >= EXPERT_GOAL,  # False for a NaN score
+        "unsettled": _unsettled(score, EXPERT_GOAL, len(used)),
         "base_seeds": base_seeds,
         "base_score": list(bootstrap_ci([base[s] for s in base_seeds])) if base_seeds else None,
     }
@@ -83,8 +94,8 @@ def judge_medium(variant: dict[int, float], base: dict[int, float], seeds: set[i
         "base_score": list(base_score),
         "difference": list(diff),
         "threshold": base_score[0] - margin,
-        "holds": diff[0] >= -margin,
-        "unsettled": len(used) == 1 or diff[1] < -margin <= diff[2],
+        "holds": diff[0] >= -margin,  # False for a NaN score
+        "unsettled": _unsettled(diff, -margin, len(used)),
     }
 
 
@@ -129,13 +140,16 @@ def _table(cells: list[dict]) -> list[str]:
         "|---|---|---|---|---:|---:|---|:---:|",
     ]
     for c in cells:
+        base = _interval(c["base_score"])
         if c["kind"] == "expert":
             test = f"≥ {EXPERT_GOAL:g}"
+            if c["base_score"] is not None and c["base_seeds"] != c["seeds"]:
+                base += f" (seeds {','.join(map(str, c['base_seeds']))})"
         else:
             test = f"≥ {c['threshold']:.1f} (paired difference {_interval(c['difference'])})"
         lines.append(
             f"| {c['task']} | {c['kind']} | {','.join(map(str, c['seeds']))} | {c['role']} | "
-            f"{_interval(c['score'])} | {_interval(c['base_score'])} | {test} | {_verdict(c)} |"
+            f"{_interval(c['score'])} | {base} | {test} | {_verdict(c)} |"
         )
     return lines
 

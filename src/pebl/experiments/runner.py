@@ -101,13 +101,13 @@ def seconds_per_step(name: str, cpu: str | None = None) -> dict[str, float]:
     for path in Path("results", name).glob("*/runs/*.json"):
         try:
             r = json.loads(path.read_text())
-            per_step = float(r["wall_time_s"]) / r["gradient_steps"]
+            algo, per_step = r["algo"], float(r["wall_time_s"]) / r["gradient_steps"]
             run_cpu = (r.get("machine") or {}).get("cpu")
         except (ValueError, KeyError, TypeError, ZeroDivisionError, AttributeError):
             continue
-        anywhere.setdefault(r["algo"], []).append(per_step)
+        anywhere.setdefault(algo, []).append(per_step)
         if cpu is not None and run_cpu == cpu:
-            here.setdefault(r["algo"], []).append(per_step)
+            here.setdefault(algo, []).append(per_step)
     return {algo: statistics.median(here.get(algo) or t) for algo, t in anywhere.items()}
 
 
