@@ -314,9 +314,11 @@ def test_pebl_sac_bc_keeps_the_actor_at_the_data_where_the_clone_term_is_large()
     cloned, metrics = bandit_policy(PeblSACBCConfig(**base, bc_weight=20.0))
     assert "bc_term" in metrics
     assert (cloned.act(s) + 0.5 * s).abs().max().item() < 0.15  # at the data's action
+    cloned_gap = metrics["action_gap"].item()  # mean (tanh(mean_pi(s)) - a)^2 on the batch
     free, metrics = bandit_policy(PeblSACConfig(**base))
     assert "bc_term" not in metrics
     assert (free.act(s) + 0.5 * s).abs().max().item() > 0.3  # drawn off it by the reward
+    assert cloned_gap < 0.01 < metrics["action_gap"].item()  # measured: 0.0023 and 0.044
 
 
 def test_pebl_sac_bc_at_weight_zero_is_pebl_sac_and_negative_weights_are_refused():

@@ -97,8 +97,14 @@ def test_pessimism_panels_keep_pebl_sac_and_its_variant_apart(tmp_path):
     for name, c_pi in (("pebl_sac", 2.0), ("pebl_sac_bc", 0.5), ("sac", 9.0)):
         rows = "".join(f"{s},{c_pi},1.0,1.5,10.0,12.0,11.0\n" for s in range(0, 100, 10))
         (metrics / f"hopper-expert_{name}_seed0.csv").write_text(header + rows)
+    # a newer run also logs the actor's squared distance to the data's action
+    rows = "".join(f"{s},0.5,1.0,1.5,10.0,12.0,11.0,0.02\n" for s in range(0, 100, 10))
+    (metrics / "hopper-medium_pebl_sac_bc_seed0.csv").write_text(
+        header.replace("\n", ",action_gap\n") + rows
+    )
     _pessimism(tmp_path)
     table = (tmp_path / "pessimism.md").read_text()
-    assert "| hopper-expert PEBL SAC | 1 | 90 | 2 | 1.5 | +2 | +1 |" in table
+    assert "| hopper-expert PEBL SAC | 1 | 90 | 2 | 1.5 | +2 | +1 | — |" in table
     assert "| hopper-expert PEBL SAC+BC | 1 | 90 | 0.5 |" in table
+    assert "| hopper-medium PEBL SAC+BC | 1 | 90 | 0.5 | 1.5 | +2 | +1 | 0.02 |" in table
     assert "| hopper-expert SAC " not in table  # SAC has no ensemble

@@ -201,9 +201,15 @@ class PeblSAC(SAC):
         lower_pi = mu_pi - c_pi * sigma_pi
         actor_loss = (alpha * log_pi - lower_pi).mean()
         if cfg.bc_weight > 0:
-            clone = behaviour_cloning_term(lower_pi, self.actor.mode(obs), batch.action)
+            mode = self.actor.mode(obs)
+            clone = behaviour_cloning_term(lower_pi, mode, batch.action)
             actor_loss = actor_loss + cfg.bc_weight * clone
             metrics["bc_term"] = clone.detach()
+        else:
+            with torch.no_grad():  # for the metric only (deterministic: no random draw)
+                mode = self.actor.mode(obs)
+        # How far the action the policy acts with is from the data's (the expert-data failure)
+        metrics["action_gap"] = (mode.detach() - batch.action).pow(2).mean()
         # 4. critics: masked Huber of every head against the one shared pessimistic target.
         y = self.target_from(batch.reward, batch.terminal, m_next, next_log_pi)
         td = TD_LOSSES[cfg.td_loss]  # Huber (delta 1) by default

@@ -351,6 +351,10 @@ def _curves(rows: list[dict], results: Path) -> None:
     plt.close(fig)
 
 
+# logged by runs from 2026-12-17 on: mean (tanh(mean_pi(s)) - a_data)^2 on the batch
+OPTIONAL_PESSIMISM = ("action_gap",)
+
+
 def _pessimism(results: Path) -> None:
     """``pessimism.png`` (where PEBL SAC or its variant ran): its training metrics per data set
     and algorithm, mean over seeds. Top: C_pi and sigma at the actor's actions over sigma at
@@ -389,7 +393,8 @@ def _pessimism(results: Path) -> None:
         )
         if not rows or any(k not in rows[0] for k in needed):
             continue
-        cols = {k: np.array([float(r[k] or "nan") for r in rows]) for k in needed}
+        present = needed + tuple(k for k in OPTIONAL_PESSIMISM if k in rows[0])
+        cols = {k: np.array([float(r[k] or "nan") for r in rows]) for k in present}
         panels.setdefault(f"{cell} {NAMES[algo]}", []).append(cols)
     if not panels:
         return
@@ -435,7 +440,8 @@ def _pessimism(results: Path) -> None:
 def write_pessimism_table(panels: dict[str, list[dict[str, Any]]], results: Path) -> None:
     """``pessimism.md``: the quantities ``pessimism.png`` draws, averaged over the last tenth of
     the logged steps and over seeds (missing values skipped), one row per (data set,
-    algorithm)."""
+    algorithm), and the actor's squared distance to the data's action (``action_gap``) where
+    every seed logged it."""
     import numpy as np
 
     from pebl.io import atomic_path
@@ -445,8 +451,8 @@ def write_pessimism_table(panels: dict[str, list[dict[str, Any]]], results: Path
         "steps and over seeds (the curves: `pessimism.png`).",
         "",
         "| data set, algorithm | seeds | steps | C_π | σ(π) / σ(data) | μ(s, π) − μ(s, a_data) "
-        "| (μ − C_π σ)(s, π) − μ(s, a_data) |",
-        "|---|---:|---:|---:|---:|---:|---:|",
+        "| (μ − C_π σ)(s, π) − μ(s, a_data) | (π(s) − a_data)² |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for name in sorted(panels):
         runs = panels[name]
@@ -457,10 +463,11 @@ def write_pessimism_table(panels: dict[str, list[dict[str, Any]]], results: Path
             return float(np.nanmean([r[key][tail] for r in runs]))
 
         ratio = last("sigma_policy") / last("sigma_data")
+        gap = f"{last('action_gap'):.3g}" if all("action_gap" in r for r in runs) else "—"
         lines.append(
             f"| {name} | {len(runs)} | {int(runs[0]['step'][n - 1])} | {last('c_pi'):.3g} | "
             f"{ratio:.3g} | {last('q_policy_mean') - last('q_data_mean'):+.3g} | "
-            f"{last('lower_policy_mean') - last('q_data_mean'):+.3g} |"
+            f"{last('lower_policy_mean') - last('q_data_mean'):+.3g} | {gap} |"
         )
     with atomic_path(results / "pessimism.md") as tmp:
         tmp.write_text("\n".join(lines) + "\n")
