@@ -24,7 +24,7 @@ from typing import Any
 
 from pebl.errors import PeblError
 from pebl.experiments.grid import Grid, name_list, speed_label
-from pebl.experiments.locomotion_criteria import write_criteria
+from pebl.experiments.locomotion_criteria import task_and_kind, write_criteria
 from pebl.experiments.stats import bootstrap_ci
 
 TASKS = ("halfcheetah", "hopper", "walker2d")
@@ -204,10 +204,6 @@ GRID = LocomotionGrid()
 
 
 # --------------------------------------------------------------------------- aggregation
-def _cell(r: dict) -> tuple[str, str]:
-    return r["env"].partition(":")[2], r.get("kind") or r["dataset"].get("kind")
-
-
 def aggregate(results: Path) -> dict:
     """``summary.json``, ``summary.md`` (beside Table 7.2 and the anchors), ``curves.png``;
     where PEBL SAC or ``pebl_sac_bc`` ran, ``pessimism.png`` and ``pessimism.md``; where
@@ -220,7 +216,7 @@ def aggregate(results: Path) -> dict:
         raise PeblError(f"no result files under {results / 'runs'}")
     cells: dict[tuple[str, str, str], list[dict]] = {}
     for r in rows:
-        task, kind = _cell(r)
+        task, kind = task_and_kind(r)
         cells.setdefault((task, kind, r["algo"]), []).append(r)
     summary = []
     for (task, kind, algo), runs in sorted(cells.items()):
@@ -312,7 +308,8 @@ def _curves(rows: list[dict], results: Path) -> None:
     from pebl.io import atomic_path
 
     panels = sorted(
-        {_cell(r) for r in rows}, key=lambda c: (KINDS.index(c[1]) if c[1] in KINDS else 9, c[0])
+        {task_and_kind(r) for r in rows},
+        key=lambda c: (KINDS.index(c[1]) if c[1] in KINDS else 9, c[0]),
     )
     cols = min(3, len(panels))
     nrows = (len(panels) + cols - 1) // cols
@@ -321,7 +318,11 @@ def _curves(rows: list[dict], results: Path) -> None:
         for i, algo in enumerate(ALGOS + VARIANTS):
             curves = []
             for r in rows:
-                if _cell(r) == (task, kind) and r["algo"] == algo and r.get("learning_curve"):
+                if (
+                    task_and_kind(r) == (task, kind)
+                    and r["algo"] == algo
+                    and r.get("learning_curve")
+                ):
                     curves.append(
                         {
                             c["step"]: normalized_score(r["env"], c["return_mean"])

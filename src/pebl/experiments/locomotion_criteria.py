@@ -26,7 +26,7 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
-from pebl.experiments.stats import bootstrap_ci
+from pebl.experiments.stats import bootstrap_ci, format_interval, steps_text
 
 VARIANT = "pebl_sac_bc"
 BASE = "pebl_sac"
@@ -35,7 +35,8 @@ EXPERT_GOAL = 95.0
 TOLERANCE = 0.05  # of PEBL SAC's |medium score|
 
 
-def _task_kind(r: dict) -> tuple[str, str]:
+def task_and_kind(r: dict) -> tuple[str, str]:
+    """(task, data kind) of a locomotion result file: ``("hopper", "medium")``."""
     return r["env"].partition(":")[2], r.get("kind") or r["dataset"].get("kind")
 
 
@@ -43,7 +44,7 @@ def _scores(rows: Iterable[dict]) -> dict[tuple[str, str, str], dict[int, float]
     """(task, kind, algo) -> seed -> final normalised score."""
     out: dict[tuple[str, str, str], dict[int, float]] = {}
     for r in rows:
-        task, kind = _task_kind(r)
+        task, kind = task_and_kind(r)
         score = r.get("normalized_score")  # None where the return was not finite
         out.setdefault((task, kind, r["algo"]), {})[int(r["seed"])] = (
             float("nan") if score is None else float(score)
@@ -123,13 +124,6 @@ def criteria(rows: Sequence[dict]) -> dict[str, list[dict]]:
     return out
 
 
-def _interval(v: Sequence[float] | None) -> str:
-    if v is None:
-        return "—"
-    mean, low, high = v
-    return f"{mean:.1f}" if low == high else f"{mean:.1f} [{low:.1f}, {high:.1f}]"
-
-
 def _verdict(c: dict) -> str:
     return ("yes" if c["holds"] else "**no**") + (" (unsettled)" if c["unsettled"] else "")
 
@@ -140,24 +134,26 @@ def _table(cells: list[dict]) -> list[str]:
         "|---|---|---|---|---:|---:|---|:---:|",
     ]
     for c in cells:
-        base = _interval(c["base_score"])
+        base = format_interval(c["base_score"], 1)
         if c["kind"] == "expert":
             test = f"≥ {EXPERT_GOAL:g}"
             if c["base_score"] is not None and c["base_seeds"] != c["seeds"]:
                 base += f" (seeds {','.join(map(str, c['base_seeds']))})"
         else:
-            test = f"≥ {c['threshold']:.1f} (paired difference {_interval(c['difference'])})"
+            test = (
+                f"≥ {c['threshold']:.1f} (paired difference {format_interval(c['difference'], 1)})"
+            )
         lines.append(
             f"| {c['task']} | {c['kind']} | {','.join(map(str, c['seeds']))} | {c['role']} | "
-            f"{_interval(c['score'])} | {base} | {test} | {_verdict(c)} |"
+            f"{format_interval(c['score'], 1)} | {base} | {test} | {_verdict(c)} |"
         )
     return lines
 
 
 def criteria_markdown(tables: dict[str, list[dict]], steps: Sequence[int]) -> str:
-    steps_text = "/".join(f"{s:,}".replace(",", " ") for s in steps) or "?"
     lines = [
-        f"# PEBL SAC+BC ({VARIANT}) against the expert-data goal, {steps_text} gradient steps",
+        f"# PEBL SAC+BC ({VARIANT}) against the expert-data goal, "
+        f"{steps_text(steps)} gradient steps",
         "",
         "Written by `pebl plot locomotion` (`src/pebl/experiments/locomotion_criteria.py`).",
         "Per task, mean over seeds of the final normalised score: on expert data",

@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from pebl.experiments.grid import run_label
-from pebl.experiments.stats import bootstrap_ci
+from pebl.experiments.stats import bootstrap_ci, format_interval, steps_text
 
 IMPROVED = "pebl_ddqn_support"
 THESIS_PEBL = "pebl_ddqn"
@@ -143,11 +143,6 @@ def criteria(rows: Sequence[dict]) -> dict[str, list[dict]]:
     return out
 
 
-def _interval(v: Sequence[float]) -> str:
-    mean, low, high = v
-    return f"{mean:.2f}" if low == high else f"{mean:.2f} [{low:.2f}, {high:.2f}]"
-
-
 def _table(cells: list[dict]) -> list[str]:
     lines = [
         "| game | ε | seeds | role | improved PEBL | best baseline | gap | return ≥ best − 5 % | "
@@ -164,7 +159,8 @@ def _table(cells: list[dict]) -> list[str]:
         missing = f"; no {', '.join(c['missing_baselines'])}" if c["missing_baselines"] else ""
         lines.append(
             f"| {c['game']} | {c['epsilon']:g} | {','.join(map(str, c['seeds']))} | {c['role']} | "
-            f"{_interval(c['return'])} | {c['best_baseline']} {_interval(c['best_return'])}"
+            f"{format_interval(c['return'])} | {c['best_baseline']} "
+            f"{format_interval(c['best_return'])}"
             f"{missing} | {c['gap']:+.2f}{rel} | {'yes' if c['return_holds'] else '**no**'}"
             f"{' (unsettled)' if c['return_unsettled'] else ''} | "
             f"{c['overestimation'][0]:+.2f} | {'yes' if c['overestimation_holds'] else '**no**'}"
@@ -182,9 +178,9 @@ def _tally(cells: list[dict]) -> str:
 
 
 def criteria_markdown(tables: dict[str, list[dict]], steps: Sequence[int]) -> str:
-    steps_text = "/".join(f"{s:,}".replace(",", " ") for s in steps) or "?"
     lines = [
-        f"# The improved PEBL ({IMPROVED}) against item 3's test, {steps_text} gradient steps",
+        f"# The improved PEBL ({IMPROVED}) against item 3's test, "
+        f"{steps_text(steps)} gradient steps",
         "",
         "Written by `pebl plot minatar` (`src/pebl/experiments/minatar_criteria.py`). Per cell,",
         "mean over the seeds every compared learner has there: the improved PEBL's return",
