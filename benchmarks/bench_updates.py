@@ -46,10 +46,24 @@ OPTIONS = {
 BATCH = 256
 # The algorithms whose updates run their network maths through ``Algorithm.fast`` (all speed
 # options apply); the others (DDQN, discrete BCQ, BC) ignore the options: float32 rows only.
-ACCELERATED = ("pebl_ddqn", "pebl_sac", "sac", "cql", "bcq_vae")
+ACCELERATED = (
+    "pebl_ddqn",
+    "pebl_ddqn_support",
+    "pebl_sac",
+    "pebl_sac_bc",
+    "sac",
+    "cql",
+    "bcq_vae",
+)
 # (label, observation shape, action size): Breakout has 4 channels and the full action set of 6;
-# maze2d observes (x, y, vx, vy) and acts in 2-D; halfcheetah observes 17 and acts in 6-D.
-SHAPES = {"breakout": ((4, 10, 10), 6), "maze2d": ((4,), 2), "halfcheetah": ((17,), 6)}
+# maze2d observes (x, y, vx, vy) and acts in 2-D; halfcheetah observes 17 and acts in 6-D,
+# hopper 11 and 3-D.
+SHAPES = {
+    "breakout": ((4, 10, 10), 6),
+    "maze2d": ((4,), 2),
+    "halfcheetah": ((17,), 6),
+    "hopper": ((11,), 3),
+}
 
 
 def make_batch(shape: str, heads: int, device: str) -> Batch:
@@ -201,6 +215,7 @@ def main() -> None:
     for name, shape, o in [
         ("pebl_ddqn", "breakout", {"heads": 10}),
         ("pebl_ddqn", "breakout", {"heads": 10, "prior_torso": "frozen"}),
+        ("pebl_ddqn_support", "breakout", {"heads": 10}),
         ("ddqn", "breakout", {}),
         ("bcq", "breakout", {}),
         ("bc", "breakout", {}),
@@ -208,6 +223,8 @@ def main() -> None:
         ("pebl_sac", "maze2d", {"heads": 15, "cache_data_priors": True}),
         ("pebl_sac", "maze2d", {"heads": 15, "activation": "relu"}),
         ("pebl_sac", "halfcheetah", {"heads": 15}),
+        ("pebl_sac", "hopper", {"heads": 15}),
+        ("pebl_sac_bc", "hopper", {"heads": 15}),
         ("sac", "maze2d", {}),
         ("cql", "maze2d", {}),
         ("bcq_vae", "maze2d", {}),
@@ -233,7 +250,7 @@ def main() -> None:
         f"({min(rates16):.0f}-{max(rates16):.0f})"
     )
     print(
-        f"{'algo':<10} {'shape':<12} {'variant':<7} {'option':<13} {'updates/s':>10} {'ms':>8} "
+        f"{'algo':<17} {'shape':<12} {'variant':<7} {'option':<13} {'updates/s':>10} {'ms':>8} "
         f"{'GFLOP/upd':>10} {'GFLOP/s':>9} {'/f32 rate':>9} {'(range)':>13} {'/bf16 rate':>10} "
         f"{'faults':>7}"
     )
@@ -247,7 +264,7 @@ def main() -> None:
             else r.get("activation", "")
         )
         print(
-            f"{r['algo']:<10} {r['shape']:<12} {variant:<7} "
+            f"{r['algo']:<17} {r['shape']:<12} {variant:<7} "
             f"{r['option']:<13} {r['updates_per_s']:>10.2f} "
             f"{r['ms_per_update']:>8.2f} {r['gflop_per_update']:>10.3f} "
             f"{r['achieved_gflops']:>9.1f} {r['ratio_to_matmul']:>9.1%} "
