@@ -24,6 +24,10 @@ def one_line_error(proc, expect=""):
     return lines[0]
 
 
+# registered variants that take their base algorithm's tiny settings
+VARIANT_OF = {"pebl_ddqn_support": "pebl_ddqn", "pebl_sac_bc": "pebl_sac"}
+
+
 def build(algo, obs_shape, seed=0, n_actions=None):
     """A freshly initialised algorithm with tiny networks (no training needed)."""
     from pebl import algos
@@ -32,7 +36,8 @@ def build(algo, obs_shape, seed=0, n_actions=None):
     cls, config_cls, kind = algos.lookup(algo)
     torch.manual_seed(seed)
     n = n_actions or (3 if kind == "discrete" else 2)
-    return cls(obs_shape, n, with_overrides(config_cls(), TINY[algo]), device="cpu"), kind
+    tiny = TINY[VARIANT_OF.get(algo, algo)]
+    return cls(obs_shape, n, with_overrides(config_cls(), tiny), device="cpu"), kind
 
 
 def random_actions(kind, batch, seed=0):
@@ -42,23 +47,32 @@ def random_actions(kind, batch, seed=0):
     return torch.rand((batch, 2), generator=g) * 2 - 1
 
 
-@pytest.mark.parametrize("algo", sorted(TINY))
+@pytest.mark.parametrize("algo", sorted({*TINY, *VARIANT_OF}))
 def test_inference_state_is_enough_to_act_and_value_like_the_algorithm(algo):
     """For every registered algorithm: the policy file's state (no targets, optimizers,
     counters or random streams) rebuilds the same actions and values in a fresh algorithm."""
     from pebl.algos import REGISTRY
-    from pebl.policy import INFERENCE_STATE, load_inference_state, policy_state
+    from pebl.policy import load_inference_state, policy_state
 
-    assert set(INFERENCE_STATE) == set(REGISTRY)
+    assert set(REGISTRY) == {*TINY, *VARIANT_OF}  # every registered algorithm is tested here
+    declared = REGISTRY[algo][0].inference_state
+    assert declared, f"{algo} declares no inference_state"
     shapes = [(5,), (4, 10, 10)] if REGISTRY[algo][2] == "discrete" else [(5,)]
     for shape in shapes:
         trained, kind = build(algo, shape, seed=0)
         fresh, _ = build(algo, shape, seed=1)
-        state = policy_state(trained, algo)
-        assert set(state) == set(INFERENCE_STATE[algo]) <= set(trained.checkpointed)
+        with torch.no_grad():  # also move what every seed initialises alike (C_pi, temperatures)
+            for obj in trained.checkpointed.values():
+                if isinstance(obj, torch.nn.Module):
+                    for p in obj.parameters():
+                        p.add_(0.1 * torch.randn_like(p))
+                elif isinstance(obj, torch.Tensor) and obj.is_floating_point():
+                    obj.add_(0.3)
+        state = policy_state(trained)
+        assert set(state) == set(declared) <= set(trained.checkpointed)
         for key in state:
             assert not key.endswith("_target") and "opt" not in key and key != "rng"
-        load_inference_state(fresh, algo, state, "test")
+        load_inference_state(fresh, state, "test")
         obs = torch.rand((6, *shape))
         a, b = trained.act(obs), fresh.act(obs)
         assert torch.equal(a, b)

@@ -1,13 +1,13 @@
 """A trained policy for deployment: ``pebl.load_policy(path)`` -> :class:`Policy`.
 
 A policy file (``policy.pt`` of a training run) holds what inference needs and nothing else:
-the networks that act and value (no target networks, no optimizer state, no counters, no
-random streams; :data:`INFERENCE_STATE`), the pessimism coefficient of an ensemble, and a
-JSON description (``policy_json``): algorithm and config, observation shape, action space, and
-the out-of-distribution calibration. Training checkpoints keep everything else. Files written
-before this format (the whole algorithm state, ``pebl-checkpoint-v1-policy``) and training
-checkpoints load too (older files take their spaces from the environment they name); only
-policy files carry a calibration.
+the networks that act and value (each algorithm's ``inference_state``: no target networks,
+no optimizer state, no counters, no random streams), the pessimism coefficient of an ensemble,
+and a JSON description (``policy_json``): algorithm and config, observation shape, action
+space, and the out-of-distribution calibration. Training checkpoints keep everything else.
+Files written before this format (the whole algorithm state, ``pebl-checkpoint-v1-policy``)
+and training checkpoints load too (older files take their spaces from the environment they
+name); only policy files carry a calibration.
 
 :class:`Policy` needs no environment. For a batch of observations (numpy or torch, or a single
 observation without the batch axis) it gives
@@ -61,31 +61,13 @@ OOD_QUANTILE = 0.99
 CALIBRATION_ROWS = 16_384
 OUTPUTS = ("action", "mean", "std", "lower", "ood")
 
-# What each algorithm's inference reads from its ``checkpointed`` state. Everything else there
-# (targets, optimizers, temperatures, counters, random streams) only trains.
-INFERENCE_STATE: dict[str, tuple[str, ...]] = {
-    "pebl_ddqn": ("q", "log_c_pi"),
-    "pebl_ddqn_frozen": ("q", "log_c_pi"),
-    "pebl_ddqn_support": ("q", "log_c_pi"),
-    "ddqn": ("q",),
-    "cql_discrete": ("q",),
-    "bc": ("policy",),
-    "bcq": ("net",),
-    "pebl_sac": ("actor", "critic", "c_pi"),
-    "pebl_sac_bc": ("actor", "critic", "c_pi"),
-    "sac": ("actor", "critic"),
-    "cql": ("actor", "critic"),
-    "bc_gaussian": ("actor",),
-    "bcq_vae": ("vae", "actor", "critic"),
-}
 
-
-def inference_keys(algo: Any, algo_name: str) -> tuple[str, ...]:
-    """The ``checkpointed`` entries inference needs (:data:`INFERENCE_STATE`); for an
-    algorithm not listed there, every module except ``*_target`` ones and every float tensor
+def inference_keys(algo: Any) -> tuple[str, ...]:
+    """The ``checkpointed`` entries inference needs (``Algorithm.inference_state``); for an
+    algorithm that declares none, every module except ``*_target`` ones and every float tensor
     (a conservative default: it may keep a little more than needed, never less)."""
-    if algo_name in INFERENCE_STATE:
-        return INFERENCE_STATE[algo_name]
+    if type(algo).inference_state:
+        return type(algo).inference_state
     return tuple(
         k
         for k, v in algo.checkpointed.items()
@@ -94,26 +76,26 @@ def inference_keys(algo: Any, algo_name: str) -> tuple[str, ...]:
     )
 
 
-def policy_state(algo: Any, algo_name: str) -> dict[str, Any]:
+def policy_state(algo: Any) -> dict[str, Any]:
     """The state dicts (modules) and copies (tensors) of :func:`inference_keys`."""
     out: dict[str, Any] = {}
-    for key in inference_keys(algo, algo_name):
+    for key in inference_keys(algo):
         obj = algo.checkpointed[key]
         out[key] = obj.detach().clone() if isinstance(obj, Tensor) else obj.state_dict()
     return out
 
 
-def load_inference_state(algo: Any, algo_name: str, state: dict[str, Any], path: Any) -> None:
+def load_inference_state(algo: Any, state: dict[str, Any], path: Any) -> None:
     """Load :func:`inference_keys` from ``state`` (a policy file's, or a whole algorithm
     state); the rest of the algorithm keeps its initial values (it is not used to act)."""
     from pebl.validate import check_state
 
     try:
-        check_state(policy_state(algo, algo_name), state, "")
+        check_state(policy_state(algo), state, "")
     except PeblError as exc:
         raise PeblError(f"policy {path}: weights do not match the algorithm ({exc})") from None
     try:
-        for key in inference_keys(algo, algo_name):
+        for key in inference_keys(algo):
             obj = algo.checkpointed[key]
             if isinstance(obj, Tensor):
                 with torch.no_grad():
@@ -460,7 +442,7 @@ def write_policy_file(
             "format": POLICY_FORMAT,
             "identity_json": json.dumps(identity),
             "policy_json": json.dumps(description),
-            "algorithm": policy_state(algo, algo_name),
+            "algorithm": policy_state(algo),
         },
     )
 
@@ -559,7 +541,7 @@ def read_algorithm(path: str | Path, device: str | torch.device = "cpu"):
         dev,
     )
     algo = cls(obs_shape, n_actions, config, device=dev)
-    load_inference_state(algo, name, blob.get("algorithm", {}), path)
+    load_inference_state(algo, blob.get("algorithm", {}), path)
     algo.train_mode(False)
     return algo, identity, description
 
@@ -712,5 +694,4 @@ __all__ = [
     "sigma_calibration",
     "POLICY_FORMAT",
     "OOD_QUANTILE",
-    "INFERENCE_STATE",
 ]

@@ -34,6 +34,10 @@ class Algorithm:
     """Base class: subclasses set ``self.checkpointed`` (name -> module/optimizer/tensor)."""
 
     name: ClassVar[str]
+    #: the ``checkpointed`` entries acting and valuing read (what a policy file keeps); the
+    #: rest (targets, optimizers, temperatures, counters, random streams) only trains. Empty:
+    #: not declared, and ``pebl.policy`` keeps every module but targets and every float tensor.
+    inference_state: ClassVar[tuple[str, ...]] = ()
     config: Any
     #: number of bootstrap heads the data sampler must draw masks for (0: no masks)
     mask_heads: int = 0

@@ -26,6 +26,7 @@ class BCConfig:
 
 class BC(Algorithm):
     name = "bc"
+    inference_state = ("policy",)
 
     def __init__(
         self,

@@ -52,6 +52,7 @@ class GaussianBCConfig:
 
 class GaussianBC(Algorithm):
     name = "bc_gaussian"
+    inference_state = ("actor",)
 
     def __init__(
         self,

@@ -80,6 +80,7 @@ class BCQConfig:
 
 class BCQ(Algorithm):
     name = "bcq_vae"
+    inference_state = ("vae", "actor", "critic")
 
     def __init__(
         self,

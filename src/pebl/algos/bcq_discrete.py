@@ -59,6 +59,7 @@ def filtered_argmax(q: Tensor, logits: Tensor, threshold: float) -> Tensor:
 
 class DiscreteBCQ(Algorithm):
     name = "bcq"
+    inference_state = ("net",)
 
     def __init__(
         self,

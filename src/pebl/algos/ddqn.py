@@ -46,6 +46,7 @@ class DDQNSettings(Protocol):
 
 class DDQN(Algorithm):
     name = "ddqn"
+    inference_state = ("q",)
 
     def __init__(
         self,

@@ -112,6 +112,7 @@ class PeblDDQNSupportConfig(PeblDDQNConfig):
 
 class PeblDDQN(Algorithm):
     name = "pebl_ddqn"
+    inference_state = ("q", "log_c_pi")
 
     def __init__(
         self,

@@ -110,6 +110,7 @@ def per_head_min(q: Tensor) -> Tensor:
 
 class PeblSAC(SAC):
     name = "pebl_sac"
+    inference_state = ("actor", "critic", "c_pi")
     config: PeblSACConfig
 
     def __init__(

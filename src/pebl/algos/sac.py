@@ -28,6 +28,7 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 from torch import Tensor
@@ -80,6 +81,7 @@ TD_LOSSES = {"huber": huber, "mse": _squared}
 
 class SAC(Algorithm):
     name = "sac"
+    inference_state: ClassVar[tuple[str, ...]] = ("actor", "critic")  # PEBL SAC adds C_pi
 
     def __init__(
         self,
