@@ -111,6 +111,9 @@ def test_changed_configuration_is_refused_on_resume(tmp_path):
     other = OnlineSACConfig(**{**TINY.__dict__, "learning_rate": 1e-3})
     with pytest.raises(PeblError, match="another configuration"):
         train_online_sac(other, tmp_path, progress=False)
+    # how often it checkpoints is no part of a run: another schedule resumes
+    denser = OnlineSACConfig(**{**TINY.__dict__, "checkpoint_every": TINY.checkpoint_every // 3})
+    train_online_sac(denser, tmp_path, progress=False)
 
 
 def _mutate_state(key, value):

@@ -264,7 +264,10 @@ def test_same_seed_same_numbers(tiny_dataset_file, tmp_path):
 
 
 def test_continuous_crash_then_rerun_resumes_to_identical_result(tmp_path, monkeypatch):
-    """PEBL SAC on maze2d: its own random stream is checkpointed, so resuming is exact."""
+    """PEBL SAC on maze2d: its own random stream is checkpointed, so resuming is exact, also
+    under another checkpoint schedule (not part of a run's identity)."""
+    from dataclasses import replace
+
     from pebl.algos.pebl_sac import PeblSAC, PeblSACConfig
     from pebl.collect.maze2d import generate_maze2d
     from pebl.train import TrainConfig, train
@@ -298,9 +301,12 @@ def test_continuous_crash_then_rerun_resumes_to_identical_result(tmp_path, monke
         train("pebl_sac", cfg, data, "maze2d:umaze", tmp_path / "b", tc)
     monkeypatch.setattr(PeblSAC, "update", real_update)
     assert torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True)["step"] == 40
-    resumed = train("pebl_sac", cfg, data, "maze2d:umaze", tmp_path / "b", tc)
+    resumed = train(
+        "pebl_sac", cfg, data, "maze2d:umaze", tmp_path / "b", replace(tc, checkpoint_every=10)
+    )
     for key in ("return_mean", "overestimation", "learning_curve", "normalized_score"):
         assert straight[key] == resumed[key], key
+    assert "checkpoint_every" not in resumed["identity"]["train_config"]
     csv_a, csv_b = (tmp_path / name / "metrics.csv" for name in ("a", "b"))
     assert csv_a.read_text() == csv_b.read_text()
 

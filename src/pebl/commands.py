@@ -159,7 +159,7 @@ def train_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--eval-every", type=int, default=0, help="steps; 0 = final evaluation only")
     p.add_argument(
-        "--checkpoint-every", type=_positive_int, default=5_000, help="steps between checkpoints"
+        "--checkpoint-every", type=_positive_int, default=1_000, help="steps between checkpoints"
     )
     p.add_argument(
         "--log-every", type=_positive_int, default=500, help="steps between metrics.csv rows"

@@ -42,7 +42,9 @@ CHECKPOINT_FORMAT = "pebl-checkpoint-v1"
 # Training settings that do not change the numbers: never in an identity, and ignored in
 # identities written before they were moved out. The final evaluation's episode count is one: a
 # finished run asked for more episodes re-evaluates its saved final policy instead of training.
-NOT_IN_IDENTITY = ("progress", "eval_episodes")
+# How often a checkpoint is written is another (resuming is exact: tests/test_train.py), so a
+# run may resume under a denser schedule than it started with.
+NOT_IN_IDENTITY = ("progress", "eval_episodes", "checkpoint_every")
 # Training settings named in an identity only when set away from their defaults, so runs made
 # before the settings existed still resume and match.
 IN_IDENTITY_WHEN_SET = ("compile", "precision", "holdout_fraction")

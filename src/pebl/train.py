@@ -95,7 +95,7 @@ NO_ENV_REASON = (
 class TrainConfig:
     steps: int = 75_000
     log_every: int = 500
-    checkpoint_every: int = 5_000
+    checkpoint_every: int = 1_000  # not in a run's identity: any schedule resumes exactly
     eval_every: int = 0  # 0: evaluate only the final policy
     eval_episodes_during: int = 10
     eval_episodes: int = 250  # final evaluation (thesis §7.1: 250 for MinAtar)

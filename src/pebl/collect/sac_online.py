@@ -80,7 +80,7 @@ class OnlineSACConfig:
     hidden: tuple[int, ...] = (256, 256)
     eval_every: int = 10_000
     eval_episodes: int = 10
-    checkpoint_every: int = 25_000
+    checkpoint_every: int = 5_000  # not compared on resume: any schedule resumes exactly
     log_every: int = 1_000
     snapshot_window: tuple[float, float] = (0.15, 0.6)
     seed: int = 0
@@ -246,6 +246,18 @@ def _json_list(ck: dict, key: str, where: Path) -> list:
     return value
 
 
+def _compared(config_json: object) -> object:
+    """The part of a stored configuration a resume must match: all but ``checkpoint_every``
+    (how often a run saves itself changes none of its numbers)."""
+    try:
+        config = json.loads(config_json) if isinstance(config_json, str) else None
+    except json.JSONDecodeError:
+        return None
+    if not isinstance(config, dict):
+        return None
+    return {k: v for k, v in config.items() if k != "checkpoint_every"}
+
+
 def read_checkpoint(run_dir: Path, config_json: str, total_steps: int, act_dim: int) -> SavedRun:
     """Read and check ``state.pt`` + ``trajectory.npz`` of a run with configuration
     ``config_json``; anything missing, of the wrong type or inconsistent is a one-line error."""
@@ -253,7 +265,7 @@ def read_checkpoint(run_dir: Path, config_json: str, total_steps: int, act_dim: 
     ck = load_torch(state_path)
     if not isinstance(ck, dict) or ck.get("kind") != KIND:
         raise PeblError(f"{state_path}: not an online SAC checkpoint of pebl")
-    if ck.get("config_json") != config_json:
+    if _compared(ck.get("config_json")) != _compared(config_json):
         raise PeblError(f"{run_dir}: holds a run with another configuration; use another --run-dir")
     step = ck.get("step")
     if not isinstance(step, int) or isinstance(step, bool) or not 0 <= step <= total_steps:

@@ -98,7 +98,7 @@ class Profile:
     kinds: tuple[str, ...] = ("medium", "expert")
     dataset_size: int = 1_000_000
     overrides: tuple[tuple[str, str], ...] = ()  # applied to every algorithm with the field
-    checkpoint_every: int = 5_000
+    checkpoint_every: int = 1_000  # a killed run loses at most this many steps
 
 
 PROFILES = {

@@ -52,7 +52,7 @@ class Profile:
     eval_episodes_during: int
     overrides: tuple[tuple[str, str], ...] = ()  # applied to every algorithm with the field
     dataset_steps: dict[str, int] | None = None  # None: D4RL's sizes
-    checkpoint_every: int = 5_000
+    checkpoint_every: int = 1_000  # a killed run loses at most this many steps
 
 
 PROFILES = {

@@ -48,7 +48,7 @@ class Profile:
     epsilons: tuple[float, ...]
     episodes: int
     dataset_steps: int = 50_000
-    checkpoint_every: int = 5_000
+    checkpoint_every: int = 1_000  # a killed run loses at most this many steps
     eval_every: int = 0  # final evaluation only
     eval_episodes_during: int = 10
     overrides: tuple[tuple[str, str], ...] = ()
@@ -64,7 +64,7 @@ PROFILES = {
     # this 2-core machine, see results/minatar/README.md.
     "thesis-steps": Profile(75_000, (0, 1), (0.0, 0.2, 0.5, 0.8, 1.0), 100, overrides=CACHE_TARGET),
     # A reduced grid a 2-core machine runs in about a day: see results/minatar/README.md.
-    "small": Profile(15_000, (0, 1), (0.0, 0.2, 0.5, 0.8, 1.0), 100, checkpoint_every=2_500),
+    "small": Profile(15_000, (0, 1), (0.0, 0.2, 0.5, 0.8, 1.0), 100),
     # For tests and smoke runs only.
     "tiny": Profile(200, (0,), (0.5,), 3, dataset_steps=2_000, checkpoint_every=100),
 }

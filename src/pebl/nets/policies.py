@@ -198,9 +198,14 @@ class CriticEnsemble(nn.Module):
         return out.view(self.critics, self.heads, *lead)
 
     @torch.no_grad()
-    def prior_table(self, obs: Tensor, action: Tensor, chunk: int = 4096) -> Tensor:
+    def prior_table(self, obs: Tensor, action: Tensor, chunk: int = 512) -> Tensor:
         """The frozen priors' outputs at N pairs ``(obs, action)``, ``[critics * heads, N]``
-        float32 (autocast off), computed in chunks: constants of a data set, computed once."""
+        float32 (autocast off), computed in chunks: constants of a data set, computed once.
+
+        512 rows a chunk keep PEBL SAC's activations (30 x 512 x 256 floats, 16 MB) below
+        glibc's 32 MB mmap threshold, so their memory is reused (``pebl.speed.keep_freed_memory``);
+        4096-row chunks (126 MB) were mapped and faulted in afresh each time, twice as slow. Each
+        row's values do not depend on the chunk (equal bit for bit from 7 to 4096 rows here)."""
         if not isinstance(self.net, RandomizedPriorEnsemble):
             raise ValueError("prior_table: this critic has no priors")
         with torch.autocast(obs.device.type, enabled=False):
