@@ -152,3 +152,48 @@ def test_the_time_estimate_uses_this_cpus_runs_and_names_the_algorithms_never_ru
     hours = (0.4 * 9000 + runner.FALLBACK_SECONDS_PER_STEP * 1000) / 3600
     assert f"2 runs, 0 done, 2 to run: about {hours:.1f} hours" in line
     assert "bcq not run yet" in line and "ddqn not run" not in line
+
+
+def test_length_table_pairs_the_same_learner_on_the_same_data(tmp_path):
+    """``by_length.md`` sets each run beside the same algorithm, settings (speed-only ones
+    aside), data set and seed at another step count in a sibling result directory, and
+    nothing else."""
+    from pebl.experiments.minatar import write_length_table
+
+    def result(steps, ret, **config):
+        return {
+            "algo": "pebl_ddqn",
+            "env": "minatar:breakout",
+            "seed": 0,
+            "gradient_steps": steps,
+            "return_mean": ret,
+            "overestimation": {"mean": 0.5},
+            "dataset": {
+                "env": "minatar:breakout",
+                "name": "b_eps0.2",
+                "size": 50,
+                "seed": 7,
+                "epsilon": 0.2,
+            },
+            "identity": {"config": {"heads": 10, **config}},
+        }
+
+    here, short = tmp_path / "long", tmp_path / "short"
+    (short / "runs").mkdir(parents=True)
+    (here / "runs").mkdir(parents=True)
+    rows = [result(75_000, 2.0, cache_target=True)]
+    siblings = {
+        "same": result(15_000, 1.0),  # cache_target is speed only: the same learner
+        "other_config": result(15_000, 3.0, heads=5),
+        "other_data": {**result(15_000, 4.0), "dataset": {**result(0, 0)["dataset"], "seed": 8}},
+        "same_length": result(75_000, 5.0),
+    }
+    for name, r in siblings.items():
+        (short / "runs" / f"{name}.json").write_text(json.dumps(r))
+    assert write_length_table(rows, here) == 1
+    table = (here / "by_length.md").read_text()
+    assert "| breakout | 0.2 | 0 | pebl_ddqn | 75000 | 2.00 (+0.50) | 15000: 1.00 (+0.50)" in table
+    assert "3.00" not in table and "4.00" not in table and "5.00" not in table
+    # nothing to pair: no file
+    assert write_length_table([result(75_000, 2.0, heads=3)], tmp_path / "alone") == 0
+    assert not (tmp_path / "alone" / "by_length.md").exists()

@@ -218,7 +218,97 @@ def aggregate(results: Path) -> dict:
     _figures(summary, results)
     _value_curves(rows, results)
     judged = write_criteria(rows, results)
-    return {"cells": len(summary), "runs": len(rows), "criteria": judged}
+    paired = write_length_table(rows, results)
+    return {"cells": len(summary), "runs": len(rows), "criteria": judged, "by_length": paired}
+
+
+#: settings that compute the same function another way (speed only): two runs that differ in
+#: nothing else train the same learner
+SAME_FUNCTION = ("cache_target", "cache_data_priors")
+
+
+def _config_defaults(algo: str) -> dict[str, Any]:
+    from pebl import algos
+    from pebl.config import to_dict
+
+    try:
+        return to_dict(algos.lookup(algo)[1]())
+    except PeblError:  # an algorithm this version no longer has
+        return {}
+
+
+def _learner(r: dict) -> tuple[str, str, str, int]:
+    """What makes two runs the same learner on the same data, whatever their length:
+    algorithm, its config (less :data:`SAME_FUNCTION`), data set (its name, size and data
+    seed: the grid regenerates it from the committed expert; fingerprints of older results are
+    of another kind) and seed."""
+    config = {**_config_defaults(r["algo"]), **r["identity"]["config"]}  # fields added since
+    config = {k: v for k, v in config.items() if k not in SAME_FUNCTION}
+    d = r["dataset"]
+    data = json.dumps([d.get("env"), d.get("name"), d.get("size"), d.get("seed")])
+    return r["algo"], json.dumps(config, sort_keys=True), data, int(r["seed"])
+
+
+def write_length_table(rows: list[dict], results: Path) -> int:
+    """``by_length.md``: each run of ``results`` beside the runs of the same learner on the
+    same data set at other step counts in the sibling result directories (``../small``,
+    ``../ablation``, ...): the training-length question of the diagnosis, answered on the
+    cells where both lengths ran. Returns the number of runs paired (0: no file written)."""
+    from pebl.io import atomic_path
+
+    others: dict[tuple[str, str, str, int], list[tuple[dict, str]]] = {}
+    for sibling in sorted(p for p in results.parent.iterdir() if p.is_dir() and p != results):
+        if not (sibling / "runs").is_dir():
+            continue
+        for r in load_results(sibling):
+            if "identity" in r:
+                others.setdefault(_learner(r), []).append((r, sibling.name))
+    paired = []
+    for r in rows:
+        shorter = [
+            (o, where)
+            for o, where in others.get(_learner(r), [])
+            if o["gradient_steps"] != r["gradient_steps"]
+        ]
+        if shorter:
+            paired.append((r, shorter))
+    if not paired:
+        return 0
+
+    def cell(r: dict) -> str:
+        over = (r.get("overestimation") or {}).get("mean")
+        return f"{r['return_mean']:.2f}" + ("" if over is None else f" ({over:+.2f})")
+
+    lines = [
+        f"# {results.name}: the same learners at other training lengths",
+        "",
+        "Written by `pebl plot minatar`. Each run here beside the runs of the same algorithm",
+        "and settings (speed-only settings aside: " + ", ".join(SAME_FUNCTION) + ") on the",
+        "same data set and seed in the sibling result directories; return (over-estimation",
+        "of the value estimate at s₀). The other runs may differ in machine and speed options",
+        "(their result files say).",
+        "",
+        "| game | ε | seed | label | steps | here | other lengths: steps, return (over-est.) "
+        "[where, label] |",
+        "|---|---:|---:|---|---:|---:|---|",
+    ]
+
+    def order(pair: tuple[dict, list]) -> tuple:
+        r = pair[0]
+        return r["env"], float(r["dataset"]["epsilon"]), r["seed"], run_label(r)
+
+    for r, shorter in sorted(paired, key=order):
+        other = "; ".join(
+            f"{o['gradient_steps']}: {cell(o)} [{where}, {run_label(o)}]"
+            for o, where in sorted(shorter, key=lambda x: (x[0]["gradient_steps"], x[1]))
+        )
+        lines.append(
+            f"| {r['env'].partition(':')[2]} | {float(r['dataset']['epsilon']):g} | {r['seed']} "
+            f"| {run_label(r)} | {r['gradient_steps']} | {cell(r)} | {other} |"
+        )
+    with atomic_path(results / "by_length.md") as tmp:
+        tmp.write_text("\n".join(lines) + "\n")
+    return len(paired)
 
 
 def label_table(summary: list[dict]) -> str:
