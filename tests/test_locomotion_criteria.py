@@ -97,3 +97,19 @@ def test_a_run_without_a_normalised_score_fails_unsettled_and_pebl_sacs_seeds_ar
     from pebl.experiments.locomotion_criteria import criteria_markdown
 
     assert "| 3.0 (seeds 0) |" in criteria_markdown(criteria(data), [50_000])
+
+
+def test_medium_cells_without_pebl_sac_are_listed_not_dropped(tmp_path):
+    data = [r for r in rows() if not (r["algo"] == "pebl_sac" and r["kind"] == "medium")]
+    data += [r for r in rows(task="walker2d") if r["algo"] == "pebl_sac_bc"]
+    data.append(result("pebl_sac", "hopper", "medium", 0, 51.0))
+    tables = criteria(data)
+    assert tables["not_judged"] == [{"task": "walker2d", "kind": "medium", "seeds": [0, 1]}]
+    assert cell(tables, "all_seeds", "hopper", "medium")["seeds"] == [0]
+    write_criteria(data, tmp_path)
+    assert "walker2d-medium (seeds 0,1)" in (tmp_path / "criteria.md").read_text()
+    # only cells that cannot be judged yet: the file still says so
+    lone = [r for r in data if r["env"] == "mujoco:walker2d" and r["kind"] == "medium"]
+    (tmp_path / "lone").mkdir()
+    assert write_criteria(lone, tmp_path / "lone") == 0
+    assert "Not judged yet" in (tmp_path / "lone" / "criteria.md").read_text()

@@ -101,3 +101,52 @@ def test_markdown_and_files(tmp_path):
     assert (tmp_path / "criteria.md").read_text() == text
     assert not write_criteria([r for r in rows if r["algo"] != "pebl_ddqn_support"], tmp_path)
     assert not (tmp_path / "criteria.md").exists()  # a stale verdict is removed
+
+
+def test_the_line_is_five_percent_of_the_best_baselines_size_below_it_when_negative():
+    rows = [dict(r, return_mean=r["return_mean"] - 20.0) for r in grid({0: 9.5, 1: 10.5})]
+    cell = criteria(rows)["all_seeds"][0]  # bc best: -10 and -9, mean -9.5
+    assert cell["best_baseline"] == "bc"
+    assert abs(cell["threshold"] - (-9.5 - 0.05 * 9.5)) < 1e-12  # -9.975, below the best
+    assert not cell["return_holds"]  # improved -10.0 < -9.975
+
+
+def test_the_best_baseline_is_the_best_on_the_mean_not_seed_by_seed():
+    rows = grid({0: 10.0, 1: 10.0})
+    for r in rows:  # bc 10 / 11 (mean 10.5), cql 12 / 8 (mean 10): bc best on the mean
+        if r["algo"] == "cql_discrete":
+            r["return_mean"] = 12.0 if r["seed"] == 0 else 8.0
+    cell = criteria(rows)["all_seeds"][0]
+    assert cell["best_baseline"] == "bc" and cell["best_return"][0] == 10.5
+    assert cell["gap_ci95"] == [-1.0, 0.0]  # paired against bc: 10 - 10 and 10 - 11
+
+
+def test_markdown_gives_the_intervals_the_left_out_seeds_and_the_cells_not_judged():
+    rows = grid({0: 9.0, 1: 10.9}, over=-1.0)
+    rows = [
+        r
+        for r in rows
+        if not (r["algo"] == "ddqn" and r["seed"] == 1 and r["dataset"]["epsilon"] == 0.2)
+    ]
+    rows.append(result("pebl_ddqn_support", "breakout", 0.5, 0, 3.0))  # no baseline there yet
+    tables = criteria(rows)
+    text = criteria_markdown(tables, [75_000])
+    assert "-0.55 [-1.00, -0.10] (-5 %)" in text  # the gap with its paired interval
+    assert "0 (not 1)" in text  # breakout ε 0.2: ddqn lacks seed 1
+    assert tables["not_judged"] == [{"game": "breakout", "epsilon": 0.5, "seeds": [0]}]
+    assert "breakout ε = 0.5 (seeds 0)" in text
+
+
+def test_a_baseline_with_a_non_finite_return_is_left_out_and_named():
+    rows = grid({0: 10.0, 1: 10.0})
+    for r in rows:
+        if r["algo"] == "bc":
+            r["return_mean"] = float("nan")
+    cell = criteria(rows)["all_seeds"][0]
+    assert cell["best_baseline"] == "cql_discrete" and cell["not_finite_baselines"] == ["bc"]
+    nan_improved = [
+        dict(r, return_mean=float("nan")) if r["algo"] == "pebl_ddqn_support" else r
+        for r in grid({0: 10.0, 1: 10.0})
+    ]
+    cell = criteria(nan_improved)["all_seeds"][0]
+    assert not cell["return_holds"] and cell["return_unsettled"]

@@ -18,7 +18,8 @@ cells, the cells it was not chosen on, and all seeds. Intervals are ``stats.boot
 seeds (two seeds: their two values); the medium test uses the paired (same data set and seed)
 difference. A verdict is *unsettled* when one seed ran, its interval reaches the line, or a
 score is missing (a run whose return was not finite has no normalised score: NaN here). PEBL
-SAC's expert score is over the variant's seeds it has, named where fewer.
+SAC's expert score is over the variant's seeds it has, named where fewer. Medium cells where the
+variant ran but PEBL SAC has none of its seeds yet are listed as not judged.
 """
 
 from __future__ import annotations
@@ -105,7 +106,12 @@ def criteria(rows: Sequence[dict]) -> dict[str, list[dict]]:
     ``{task, kind, role, ...verdict}`` sorted by task, expert before medium."""
     scores = _scores(rows)
     tasks = sorted({task for task, _, algo in scores if algo == VARIANT})
-    out: dict[str, list[dict]] = {"development": [], "held_out": [], "all_seeds": []}
+    out: dict[str, list[dict]] = {
+        "development": [],
+        "held_out": [],
+        "all_seeds": [],
+        "not_judged": [],  # medium: the variant ran, PEBL SAC has none of its seeds yet
+    }
     for task in tasks:
         for kind, judge in (("expert", judge_expert), ("medium", judge_medium)):
             variant = scores.get((task, kind, VARIANT), {})
@@ -121,6 +127,8 @@ def criteria(rows: Sequence[dict]) -> dict[str, list[dict]]:
                 if verdict is not None:
                     role = _role(task, verdict["seeds"])
                     out[table].append({"task": task, "kind": kind, "role": role, **verdict})
+            if variant and judge(variant, base, seeds) is None:
+                out["not_judged"].append({"task": task, "kind": kind, "seeds": sorted(variant)})
     return out
 
 
@@ -171,8 +179,14 @@ def criteria_markdown(tables: dict[str, list[dict]], steps: Sequence[int]) -> st
     )
     for key, title in sections:
         lines += [f"## {title}", ""]
-        lines += _table(tables[key]) if tables[key] else ["No cell has results yet."]
+        lines += _table(tables[key]) if tables[key] else ["No cell can be judged yet."]
         lines.append("")
+    if tables.get("not_judged"):
+        waiting = "; ".join(
+            f"{c['task']}-{c['kind']} (seeds {','.join(map(str, c['seeds']))})"
+            for c in tables["not_judged"]
+        )
+        lines += ["## Not judged yet (no PEBL SAC run on these seeds)", "", waiting + ".", ""]
     return "\n".join(lines)
 
 
@@ -183,7 +197,7 @@ def write_criteria(rows: Sequence[dict], results: Path) -> int:
 
     tables = criteria(rows)
     md, js = results / "criteria.md", results / "criteria.json"
-    if not tables["all_seeds"]:
+    if not tables["all_seeds"] and not tables["not_judged"]:
         md.unlink(missing_ok=True)
         js.unlink(missing_ok=True)
         return 0

@@ -16,11 +16,14 @@ another seed.
 The variant was chosen on development cells (``DEV_EPSILONS`` at ``DEV_SEEDS``); the table is
 written three times: development cells only, the cells it was not chosen on (every other
 epsilon at every seed, and the development epsilons at the other seeds), and all seeds at
-every epsilon (the test as stated).
+every epsilon (the test as stated). Seeds of the improved learner a verdict leaves out (a
+baseline lacks them) are named with it; cells where it ran but no baseline has yet are listed
+as not judged; a baseline whose return is not finite is left out and named.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -62,7 +65,13 @@ def judge_cell(
     baselines compared are those of the seed (among ``seeds`` the improved learner ran) with
     the most baselines, lowest seed first; the seeds used are those where all of them ran."""
     candidates = sorted(set(seeds) & set(runs.get(improved, {})))
-    coverage = {s: {b for b in baselines if s in runs.get(b, {})} for s in candidates}
+
+    def finite(label: str, seed: int) -> bool:
+        return math.isfinite(float(runs[label][seed]["return_mean"]))
+
+    coverage = {
+        s: {b for b in baselines if s in runs.get(b, {}) and finite(b, s)} for s in candidates
+    }
     if not coverage or not max(map(len, coverage.values())):
         return None
     widest = max(candidates, key=lambda s: (len(coverage[s]), -s))
@@ -77,14 +86,20 @@ def judge_cell(
     best_mean, best_low, best_high = base[best]
     ret, low, high = bootstrap_ci(returns(improved))
     over = bootstrap_ci([_overestimation(runs[improved][s]) for s in seeds_used])
+    not_finite = sorted(
+        {b for b in baselines for s in seeds_used if s in runs.get(b, {}) and not finite(b, s)}
+    )
     margin = tolerance * abs(best_mean)
     # paired over seeds (every learner of a cell and seed trains on the same data set)
     diff = bootstrap_ci([a - b for a, b in zip(returns(improved), returns(best), strict=True)])
     one_seed = len(seeds_used) == 1
     entry: dict[str, Any] = {
         "seeds": seeds_used,
+        # seeds the improved learner ran among those asked for, left out: a baseline lacks them
+        "seeds_left_out": [s for s in candidates if s not in seeds_used],
         "baselines": sorted(present),
         "missing_baselines": sorted(set(baselines) - set(present)),
+        "not_finite_baselines": not_finite,
         "return": [ret, low, high],
         "best_baseline": best,
         "best_return": [best_mean, best_low, best_high],
@@ -92,11 +107,11 @@ def judge_cell(
         "gap": ret - best_mean,
         "gap_ci95": [diff[1], diff[2]],
         "relative_gap": (ret - best_mean) / abs(best_mean) if best_mean else None,
-        "return_holds": ret >= best_mean - margin,
+        "return_holds": ret >= best_mean - margin,  # False for a NaN return
         "overestimation": list(over),
         "overestimation_holds": over[0] <= 0.0,  # False for a missing (NaN) estimate
         # not settled by the seeds run: one seed, or an interval across the criterion's line
-        "return_unsettled": one_seed or diff[1] <= -margin <= diff[2],
+        "return_unsettled": one_seed or not math.isfinite(diff[0]) or diff[1] <= -margin <= diff[2],
         "overestimation_unsettled": one_seed or not over[1] > 0.0 and not over[2] < 0.0,
         "baseline_returns": {b: base[b][0] for b in present},
     }
@@ -125,7 +140,12 @@ def criteria(rows: Sequence[dict]) -> dict[str, list[dict]]:
     ``{game, epsilon, role, ...judge_cell}``, sorted by game and epsilon."""
     by = _by_label(rows)
     cells = sorted({(g, e) for g, e, _ in by})
-    out: dict[str, list[dict]] = {"development": [], "held_out": [], "all_seeds": []}
+    out: dict[str, list[dict]] = {
+        "development": [],
+        "held_out": [],
+        "all_seeds": [],
+        "not_judged": [],  # the improved learner ran, no baseline has those seeds yet
+    }
     for game, eps in cells:
         runs = {label: seeds for (g, e, label), seeds in by.items() if (g, e) == (game, eps)}
         all_seeds = set().union(*runs.values())
@@ -140,6 +160,10 @@ def criteria(rows: Sequence[dict]) -> dict[str, list[dict]]:
             if verdict is not None:
                 role = role_of(verdict["seeds"], dev)
                 out[table].append({"game": game, "epsilon": eps, "role": role, **verdict})
+        if IMPROVED in runs and judge_cell(runs, all_seeds) is None:
+            out["not_judged"].append(
+                {"game": game, "epsilon": eps, "seeds": sorted(runs[IMPROVED])}
+            )
     return out
 
 
@@ -150,20 +174,29 @@ def _table(cells: list[dict]) -> list[str]:
         "|---|---:|---|---|---:|---|---:|:---:|---:|:---:|---:|",
     ]
     for c in cells:
-        rel = "" if c["relative_gap"] is None else f" ({100 * c['relative_gap']:+.0f} %)"
+        rel = c["relative_gap"]
+        rel_text = "" if rel is None or not math.isfinite(rel) else f" ({100 * rel:+.0f} %)"
         thesis = (
             f"{c['thesis_pebl_return']:.2f} ({c['thesis_pebl_overestimation']:+.2f})"
+            if "thesis_pebl_return" in c and math.isfinite(c["thesis_pebl_overestimation"])
+            else f"{c['thesis_pebl_return']:.2f}"
             if "thesis_pebl_return" in c
             else "—"
         )
-        missing = f"; no {', '.join(c['missing_baselines'])}" if c["missing_baselines"] else ""
+        absent = c["missing_baselines"] + c.get("not_finite_baselines", [])
+        missing = f"; no {', '.join(sorted(set(absent)))}" if absent else ""
+        seeds = ",".join(map(str, c["seeds"]))
+        if c.get("seeds_left_out"):
+            seeds += f" (not {','.join(map(str, c['seeds_left_out']))})"
+        gap = format_interval([c["gap"], *c["gap_ci95"]])  # the paired difference's interval
         lines.append(
-            f"| {c['game']} | {c['epsilon']:g} | {','.join(map(str, c['seeds']))} | {c['role']} | "
+            f"| {c['game']} | {c['epsilon']:g} | {seeds} | {c['role']} | "
             f"{format_interval(c['return'])} | {c['best_baseline']} "
             f"{format_interval(c['best_return'])}"
-            f"{missing} | {c['gap']:+.2f}{rel} | {'yes' if c['return_holds'] else '**no**'}"
+            f"{missing} | {gap}{rel_text} | {'yes' if c['return_holds'] else '**no**'}"
             f"{' (unsettled)' if c['return_unsettled'] else ''} | "
-            f"{c['overestimation'][0]:+.2f} | {'yes' if c['overestimation_holds'] else '**no**'}"
+            f"{format_interval(c['overestimation'])} | "
+            f"{'yes' if c['overestimation_holds'] else '**no**'}"
             f"{' (unsettled)' if c['overestimation_unsettled'] else ''} "
             f"| {thesis} |"
         )
@@ -189,8 +222,10 @@ def criteria_markdown(tables: dict[str, list[dict]], steps: Sequence[int]) -> st
         "Intervals: bootstrap over seeds (two seeds: their two values). *(unsettled)*: one seed",
         "only, or the interval of the paired (same data set) difference to the best baseline",
         "reaches across the −5 % line, or the over-estimation's interval across 0: the seeds",
-        "run do not settle the verdict (a further seed is due).",
-        "The thesis's PEBL DDQN is shown on the same seeds where it ran.",
+        "run do not settle the verdict (a further seed is due). The gap is the improved PEBL's",
+        "return minus the best baseline's, with the interval of the paired difference. *(not",
+        "N)*: seeds of the improved PEBL left out because a baseline has not run them yet.",
+        "The thesis's PEBL DDQN is shown where it ran on all the seeds used.",
         "",
     ]
     headings = {
@@ -230,6 +265,12 @@ def criteria_markdown(tables: dict[str, list[dict]], steps: Sequence[int]) -> st
     ]
     if unsettled:
         lines += ["## Comparisons the seeds run do not settle", "", "; ".join(unsettled) + ".", ""]
+    if tables.get("not_judged"):
+        waiting = "; ".join(
+            f"{c['game']} ε = {c['epsilon']:g} (seeds {','.join(map(str, c['seeds']))})"
+            for c in tables["not_judged"]
+        )
+        lines += ["## Not judged yet (no baseline on these seeds)", "", waiting + ".", ""]
     return "\n".join(lines)
 
 
