@@ -118,16 +118,13 @@ def criteria(rows: Sequence[dict]) -> dict[str, list[dict]]:
             base = scores.get((task, kind, BASE), {})
             seeds = set(variant) | set(base)
             dev = {s for s in seeds if (task, s) in DEV_CELLS}
-            for table, subset in (
-                ("development", dev),
-                ("held_out", seeds - dev),
-                ("all_seeds", seeds),
-            ):
-                verdict = judge(variant, base, subset) if subset else None
+            splits = {"development": dev, "held_out": seeds - dev, "all_seeds": seeds}
+            verdicts = {t: judge(variant, base, s) if s else None for t, s in splits.items()}
+            for table, verdict in verdicts.items():
                 if verdict is not None:
                     role = _role(task, verdict["seeds"])
                     out[table].append({"task": task, "kind": kind, "role": role, **verdict})
-            if variant and judge(variant, base, seeds) is None:
+            if variant and verdicts["all_seeds"] is None:
                 out["not_judged"].append({"task": task, "kind": kind, "seeds": sorted(variant)})
     return out
 

@@ -155,12 +155,14 @@ def criteria(rows: Sequence[dict]) -> dict[str, list[dict]]:
             "held_out": all_seeds - set(DEV_SEEDS) if dev else all_seeds,
             "all_seeds": all_seeds,
         }
-        for table, seeds in splits.items():
-            verdict = judge_cell(runs, seeds) if seeds else None
+        verdicts = {
+            table: judge_cell(runs, seeds) if seeds else None for table, seeds in splits.items()
+        }
+        for table, verdict in verdicts.items():
             if verdict is not None:
                 role = role_of(verdict["seeds"], dev)
                 out[table].append({"game": game, "epsilon": eps, "role": role, **verdict})
-        if IMPROVED in runs and judge_cell(runs, all_seeds) is None:
+        if IMPROVED in runs and verdicts["all_seeds"] is None:
             out["not_judged"].append(
                 {"game": game, "epsilon": eps, "seeds": sorted(runs[IMPROVED])}
             )
@@ -176,13 +178,11 @@ def _table(cells: list[dict]) -> list[str]:
     for c in cells:
         rel = c["relative_gap"]
         rel_text = "" if rel is None or not math.isfinite(rel) else f" ({100 * rel:+.0f} %)"
-        thesis = (
-            f"{c['thesis_pebl_return']:.2f} ({c['thesis_pebl_overestimation']:+.2f})"
-            if "thesis_pebl_return" in c and math.isfinite(c["thesis_pebl_overestimation"])
-            else f"{c['thesis_pebl_return']:.2f}"
-            if "thesis_pebl_return" in c
-            else "—"
-        )
+        thesis = "—"
+        if "thesis_pebl_return" in c:
+            thesis = f"{c['thesis_pebl_return']:.2f}"
+            if math.isfinite(c["thesis_pebl_overestimation"]):
+                thesis += f" ({c['thesis_pebl_overestimation']:+.2f})"
         absent = c["missing_baselines"] + c.get("not_finite_baselines", [])
         missing = f"; no {', '.join(sorted(set(absent)))}" if absent else ""
         seeds = ",".join(map(str, c["seeds"]))
