@@ -202,6 +202,35 @@ def test_kept_freed_memory_does_not_grow_on_a_loop_of_large_blocks():
     assert peak_gb < 1.2, f"peak resident {peak_gb:.2f} GB over 16 chunks of 2 x 125 MB"
 
 
+PRIOR_TABLE = """
+import resource, torch
+from pebl.speed import keep_freed_memory
+assert keep_freed_memory()
+from pebl.nets.policies import CriticEnsemble
+torch.manual_seed(0)
+critic = CriticEnsemble(11, 3, (256, 256), critics=2, heads=15, prior_scale=10.0)  # hopper's
+table = critic.prior_table(torch.randn(40_000, 11), torch.rand(40_000, 3) * 2 - 1)
+assert table.shape == (30, 40_000)
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6)
+"""
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="a glibc allocator setting")
+def test_prior_table_over_many_chunks_does_not_fragment_the_heap():
+    """PEBL SAC's prior table, 79 chunks of 512 rows with the freed memory kept: 0.40 GB peak
+    resident. With each chunk's result kept as its own block (then concatenated) the heap grew
+    ~16 MB a chunk: 1.57 GB here, and a 1M-row hopper run was killed at 23 GB."""
+    import subprocess
+    import sys
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PEBL_KEEP_FREED_MEMORY": "1"}
+    out = subprocess.run(
+        [sys.executable, "-c", PRIOR_TABLE], capture_output=True, text=True, env=env, check=True
+    )
+    peak_gb = float(out.stdout.split()[-1])
+    assert peak_gb < 0.9, f"peak resident {peak_gb:.2f} GB for a 40 000-row prior table"
+
+
 def test_precision_auto_picks_bf16_only_where_native(monkeypatch):
     from pebl import speed
 

@@ -204,16 +204,22 @@ class CriticEnsemble(nn.Module):
 
         512 rows a chunk keep PEBL SAC's activations (30 x 512 x 256 floats, 16 MB) below
         glibc's 32 MB mmap threshold, so their memory is reused (``pebl.speed.keep_freed_memory``);
-        4096-row chunks (126 MB) were mapped and faulted in afresh each time, twice as slow. Each
-        row's values do not depend on the chunk (equal bit for bit from 7 to 4096 rows here)."""
+        4096-row chunks (126 MB) were mapped and faulted in afresh each time, twice as slow. The
+        table is allocated first and each chunk written into it: a chunk's result kept as its
+        own block would be carved from a freed activation's hole, which then no longer fits the
+        next chunk's activation, and the heap grew by ~16 MB a chunk (3.4 GB over 100 000 rows;
+        a 1M-row run was killed at 23 GB). Each row's values do not depend on the chunk (equal
+        bit for bit from 7 to 4096 rows here)."""
         if not isinstance(self.net, RandomizedPriorEnsemble):
             raise ValueError("prior_table: this critic has no priors")
+        rows = obs.shape[0]
+        table = torch.empty(self.critics * self.heads, rows, device=obs.device)
         with torch.autocast(obs.device.type, enabled=False):
-            parts = [
-                self.net.prior(torch.cat([o, a], dim=-1).float())[..., 0]
-                for o, a in zip(obs.split(chunk), action.split(chunk), strict=True)
-            ]
-        return torch.cat(parts, dim=1)
+            for start in range(0, rows, chunk):
+                part = slice(start, min(start + chunk, rows))
+                pairs = torch.cat([obs[part], action[part]], dim=-1).float()
+                table[:, part] = self.net.prior(pairs)[..., 0]
+        return table
 
 
 # ---------------------------------------------------------------------------------------------
