@@ -68,6 +68,21 @@ def test_tiny_locomotion_grid_runs_resumes_and_aggregates(tmp_path):
     assert main(args) == 0  # finished runs are skipped
     assert all(p.stat().st_mtime_ns == t for p, t in before.items())
     assert main(["plot", "locomotion", "--results", str(tmp_path / "results")]) == 0
+    # an ablation (the clone weight's alternatives): its own label in files, tables, figures
+    tagged = [*args, "--algos", "pebl_sac_bc", "--set", "bc_weight=0.1", "--tag", "w0.1"]
+    assert main(tagged) == 0
+    run = json.loads(
+        (tmp_path / "results/runs/hopper-expert_pebl_sac_bc-w0.1_seed0.json").read_text()
+    )
+    assert run["tag"] == "w0.1" and run["identity"]["config"]["bc_weight"] == 0.1
+    summary = (tmp_path / "results" / "summary.md").read_text()
+    assert "| PEBL SAC+BC [w0.1] |" in summary.splitlines()[2]  # after PEBL SAC, SAC, BC
+    assert (
+        "| hopper-expert PEBL SAC+BC [w0.1] | 1 | 40 |"
+        in (tmp_path / "results" / "pessimism.md").read_text()
+    )
+    assert "| 0.1 | `pebl_sac_bc-w0.1` | — |" in (tmp_path / "results" / "criteria.md").read_text()
+    assert main([*args, "--tag", "w0.1", "--set", "bc_weight=-1"]) == 2  # refused before work
 
 
 def test_unknown_kind_or_task_is_one_line_before_any_work(tmp_path, capsys):

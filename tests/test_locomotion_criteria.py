@@ -113,3 +113,91 @@ def test_medium_cells_without_pebl_sac_are_listed_not_dropped(tmp_path):
     (tmp_path / "lone").mkdir()
     assert write_criteria(lone, tmp_path / "lone") == 0
     assert "Not judged yet" in (tmp_path / "lone" / "criteria.md").read_text()
+
+
+def weighted(weight, tag, task, kind, seed, score):
+    """A tagged ``pebl_sac_bc`` run at clone weight ``weight`` (``--set bc_weight=W --tag T``)."""
+    r = result("pebl_sac_bc", task, kind, seed, score)
+    return {**r, "tag": tag, "identity": {"config": {"bc_weight": weight}}}
+
+
+def dev_rows(expert, medium, base_medium=50.0):
+    """w = 0.4 (untagged) and PEBL SAC on the development cells, hopper seed 0."""
+    return [
+        result("pebl_sac_bc", "hopper", "expert", 0, expert),
+        result("pebl_sac_bc", "hopper", "medium", 0, medium),
+        result("pebl_sac", "hopper", "expert", 0, 3.0),
+        result("pebl_sac", "hopper", "medium", 0, base_medium),
+    ]
+
+
+def test_the_default_weight_is_chosen_when_it_meets_both_targets_on_the_development_cells():
+    from pebl.experiments.locomotion_criteria import select_weight
+
+    sel = select_weight(dev_rows(expert=96.0, medium=48.0))  # 48 >= 50 - 2.5
+    assert sel["status"] == "chosen" and sel["label"] == "pebl_sac_bc" and sel["weight"] == 0.4
+    assert sel["meets"] and not sel["ranked"]
+    # alternatives that ran anyway do not unseat a default that met both targets
+    extra = [weighted(1.0, "w1.0", "hopper", k, 0, 120.0) for k in ("expert", "medium")]
+    assert select_weight(dev_rows(96.0, 48.0) + extra)["label"] == "pebl_sac_bc"
+    # one target missed (the medium drop is 2.6 > 2.5): the alternatives must run first
+    missed = select_weight(dev_rows(expert=99.0, medium=47.4))
+    assert missed["status"] == "alternatives needed" and missed["label"] == "pebl_sac_bc"
+    assert [c["dev"] is None for c in missed["candidates"]] == [False, True, True]
+    text = criteria_markdown_of(dev_rows(99.0, 47.4))
+    assert "--set bc_weight=W --tag wW" in text and "w = 0.1 and w = 1" in text
+
+
+def criteria_markdown_of(data):
+    from pebl.experiments.locomotion_criteria import criteria_markdown
+
+    return criteria_markdown(criteria(data), [50_000])
+
+
+def test_a_missed_default_is_replaced_by_the_best_min_of_both_ratios_and_that_label_is_judged():
+    from pebl.experiments.locomotion_criteria import select_weight
+
+    data = dev_rows(expert=60.0, medium=50.0)  # w = 0.4: min(60/95, 1) = 0.632
+    data += [weighted(0.1, "w0.1", "hopper", "expert", 0, 76.0)]  # min(0.8, 1.2) = 0.8
+    data += [weighted(0.1, "w0.1", "hopper", "medium", 0, 60.0)]
+    data += [weighted(1.0, "w1.0", "hopper", "expert", 0, 99.0)]  # min(1.04, 0.9) = 0.9
+    data += [weighted(1.0, "w1.0", "hopper", "medium", 0, 45.0)]
+    sel = select_weight(data)
+    assert sel["status"] == "chosen" and sel["ranked"] and sel["label"] == "pebl_sac_bc-w1.0"
+    assert not sel["meets"]  # 45 is a 10 % drop: chosen all the same, and said so
+    # the chosen label's held-out runs are the ones judged; w = 0.4's are not
+    data += [weighted(1.0, "w1.0", "walker2d", "expert", s, 97.0 + s) for s in (0, 1)]
+    data += [result("pebl_sac_bc", "walker2d", "expert", s, 10.0) for s in (0, 1)]
+    tables = criteria(data)
+    assert cell(tables, "held_out", "walker2d", "expert")["score"][0] == 97.5
+    assert cell(tables, "development", "hopper", "expert")["score"][0] == 99.0
+    text = criteria_markdown_of(data)
+    assert "Chosen: w = 1 (`pebl_sac_bc-w1.0`)" in text and "does not meet both" in text
+    assert "| 0.1 | `pebl_sac_bc-w0.1` | 76.0 | 60.0 | 50.0 | no | 0.800 |" in text
+
+
+def test_a_tie_goes_to_the_smaller_weight_and_a_non_positive_base_scores_by_comparison():
+    from pebl.experiments.locomotion_criteria import select_weight
+
+    data = dev_rows(expert=47.5, medium=50.0)  # min(0.5, 1.0) = 0.5
+    for w, tag in ((0.1, "w0.1"), (1.0, "w1.0")):
+        data += [weighted(w, tag, "hopper", "expert", 0, 47.5)]
+        data += [weighted(w, tag, "hopper", "medium", 0, 50.0)]
+    assert select_weight(data)["label"] == "pebl_sac_bc-w0.1"
+    # PEBL SAC's medium at -2: a variant at -1 scores 1 on that term, one at -3 scores 0
+    low = dev_rows(expert=95.0, medium=-3.0, base_medium=-2.0)
+    (candidate,) = [c for c in select_weight(low)["candidates"] if c["dev"]]
+    assert candidate["dev"]["term"] == 0.0 and not candidate["dev"]["meets"]
+    high = dev_rows(expert=95.0, medium=-1.0, base_medium=-2.0)
+    assert select_weight(high)["candidates"][0]["dev"]["term"] == 1.0
+
+
+def test_the_choice_waits_for_pebl_sacs_medium_run():
+    from pebl.experiments.locomotion_criteria import select_weight
+
+    data = [
+        r for r in dev_rows(96.0, 50.0) if not (r["algo"] == "pebl_sac" and r["kind"] == "medium")
+    ]
+    sel = select_weight(data)
+    assert sel["status"] == "pending" and sel["label"] == "pebl_sac_bc"
+    assert "Not chosen yet" in criteria_markdown_of(data)

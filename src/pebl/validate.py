@@ -75,6 +75,7 @@ _RULES: dict[str, tuple[Any, str]] = {
     "phi": _NON_NEGATIVE,
     "kl_weight": _NON_NEGATIVE,
     "cql_weight": _NON_NEGATIVE,
+    "bc_weight": _NON_NEGATIVE,
     "imitation_regulariser": _NON_NEGATIVE,
     "logit_regulariser": _NON_NEGATIVE,
 }

@@ -331,7 +331,9 @@ class Grid(Generic[CellT, ProfileT]):
         import dataclasses
 
         from pebl.algos import REGISTRY, lookup
+        from pebl.config import with_overrides
         from pebl.experiments.backends import RunSpec
+        from pebl.validate import check_config
 
         for algo in args.algos:
             if algo not in REGISTRY or REGISTRY[algo][2] != self.algo_kind:
@@ -376,6 +378,14 @@ class Grid(Generic[CellT, ProfileT]):
                             metrics_dir=results,
                         )
                     )
+        # every run's settings, checked before any plan or work (a grid resumes for days:
+        # an override that one of its algorithms cannot take must not fail runs one by one)
+        checked = set()
+        for spec in specs:
+            key = (spec.algo, tuple(sorted(spec.overrides.items())))
+            if key not in checked:
+                checked.add(key)
+                check_config(with_overrides(lookup(spec.algo)[1](), spec.overrides), spec.algo)
         return specs
 
     def planned(self, args: argparse.Namespace, profile: ProfileT) -> list[tuple[Path, str, int]]:

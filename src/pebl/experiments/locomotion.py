@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from pebl.errors import PeblError
-from pebl.experiments.grid import Grid, name_list, speed_label
+from pebl.experiments.grid import TAG_PATTERN, Grid, name_list, run_label, speed_label
 from pebl.experiments.locomotion_criteria import task_and_kind, write_criteria
 from pebl.experiments.stats import bootstrap_ci
 
@@ -123,8 +123,21 @@ PROFILES = {
 }
 
 
-def run_name(task: str, kind: str, algo: str, seed: int) -> str:
-    return f"{task}-{kind}_{algo}_seed{seed}"
+def run_name(task: str, kind: str, label: str, seed: int) -> str:
+    return f"{task}-{kind}_{label}_seed{seed}"
+
+
+def display_name(label: str) -> str:
+    """A run label for tables and legends: ``PEBL SAC+BC`` or ``PEBL SAC+BC [w0.1]``."""
+    algo, _, tag = label.partition("-")
+    return NAMES.get(algo, algo) + (f" [{tag}]" if tag else "")
+
+
+def _label_order(label: str) -> tuple[int, str]:
+    """Table 7.2's algorithms first, then the variants, each before its tagged ablations."""
+    algo, _, tag = label.partition("-")
+    known = ALGOS + VARIANTS
+    return (known.index(algo) if algo in known else len(known), tag)
 
 
 def thesis_score(algo: str, task: str, kind: str) -> float | None:
@@ -140,6 +153,8 @@ class LocomotionGrid(Grid[tuple[str, str], Profile]):
     algo_kind = "continuous"
     algos = ALGOS
     known_algos = ALGOS + VARIANTS
+    # --set / --tag: the clone weight's alternatives of the selection rule (locomotion_criteria)
+    ablations = True
     profiles = PROFILES
 
     def add_axes(self, p: argparse.ArgumentParser) -> None:
@@ -217,16 +232,16 @@ def aggregate(results: Path) -> dict:
     cells: dict[tuple[str, str, str], list[dict]] = {}
     for r in rows:
         task, kind = task_and_kind(r)
-        cells.setdefault((task, kind, r["algo"]), []).append(r)
+        cells.setdefault((task, kind, run_label(r)), []).append(r)
     summary = []
-    for (task, kind, algo), runs in sorted(cells.items()):
+    for (task, kind, label), runs in sorted(cells.items()):
         score = bootstrap_ci([r["normalized_score"] for r in runs])
         over = [r["overestimation"]["mean"] for r in runs if r.get("overestimation")]
         summary.append(
             {
                 "task": task,
                 "kind": kind,
-                "algo": algo,
+                "algo": label,  # the run label: the algorithm, or <algo>-<tag>
                 "seeds": sorted(r["seed"] for r in runs),
                 "gradient_steps": sorted({r["gradient_steps"] for r in runs}),
                 "episodes": sorted({r["episodes"] for r in runs}),
@@ -234,7 +249,7 @@ def aggregate(results: Path) -> dict:
                 "normalized_score_ci95": [score[1], score[2]],
                 "overestimation_mean": sum(over) / len(over) if over else None,
                 "speed_options": sorted({speed_label(r) for r in runs}),
-                "thesis": thesis_score(algo, task, kind),
+                "thesis": None if "-" in label else thesis_score(label, task, kind),
             }
         )
     write_json(results / "summary.json", summary)
@@ -250,14 +265,14 @@ def summary_table(summary: list[dict]) -> str:
     """Table 7.2's layout: one row per (kind, task), one column per algorithm, each cell
     ``pebl's score ± half its seed interval (thesis)``, then the public anchors."""
     by = {(e["kind"], e["task"], e["algo"]): e for e in summary}
-    algos = [a for a in ALGOS + VARIANTS if any(k[2] == a for k in by)]
+    algos = sorted({k[2] for k in by}, key=_label_order)
     steps = sorted({s for e in summary for s in e["gradient_steps"]})
     lines = [
         f"Normalised final score, mean over seeds ± half the 95 % bootstrap interval "
         f"(thesis Table 7.2 in brackets); {'/'.join(map(str, steps))} gradient steps.",
         "",
         "| data set | "
-        + " | ".join(NAMES.get(a, a) for a in algos)
+        + " | ".join(display_name(a) for a in algos)
         + " | "
         + " | ".join(ANCHORS)
         + " |",
@@ -270,7 +285,7 @@ def summary_table(summary: list[dict]) -> str:
             row = []
             for algo in algos:
                 e = by.get((kind, task, algo))
-                thesis = thesis_score(algo, task, kind)
+                thesis = None if "-" in algo else thesis_score(algo, task, kind)
                 tag = "" if thesis is None else f" ({thesis:.1f})"
                 if e is None:
                     row.append("—" + tag)
@@ -288,7 +303,7 @@ def summary_table(summary: list[dict]) -> str:
     for e in summary:
         over = "—" if e["overestimation_mean"] is None else f"{e['overestimation_mean']:+.1f}"
         lines.append(
-            f"| {e['task']}-{e['kind']} | {NAMES.get(e['algo'], e['algo'])} | "
+            f"| {e['task']}-{e['kind']} | {display_name(e['algo'])} | "
             f"{len(e['seeds'])} | {'/'.join(map(str, e['episodes']))} | {over} | "
             f"{', '.join(e['speed_options'])} |"
         )
@@ -314,13 +329,14 @@ def _curves(rows: list[dict], results: Path) -> None:
     cols = min(3, len(panels))
     nrows = (len(panels) + cols - 1) // cols
     fig, axes = plt.subplots(nrows, cols, figsize=(4.6 * cols, 3.4 * nrows), squeeze=False)
+    labels = sorted({run_label(r) for r in rows}, key=_label_order)
     for ax, (task, kind) in zip(axes.flat, panels, strict=False):
-        for i, algo in enumerate(ALGOS + VARIANTS):
+        for i, label in enumerate(labels):
             curves = []
             for r in rows:
                 if (
                     task_and_kind(r) == (task, kind)
-                    and r["algo"] == algo
+                    and run_label(r) == label
                     and r.get("learning_curve")
                 ):
                     curves.append(
@@ -337,7 +353,7 @@ def _curves(rows: list[dict], results: Path) -> None:
                 steps,
                 values.mean(0),
                 color=f"C{i}",
-                label=f"{NAMES[algo]} ({len(curves)} seed{'s' if len(curves) > 1 else ''})",
+                label=f"{display_name(label)} ({len(curves)} seed{'s' if len(curves) > 1 else ''})",
             )
             if len(curves) > 1:
                 ax.fill_between(steps, values.min(0), values.max(0), color=f"C{i}", alpha=0.2)
@@ -364,6 +380,7 @@ def _pessimism(results: Path) -> None:
     §7.3): a policy that leaves the data where the spread does not grow shows sigma ratio ~1
     and a rising value gap."""
     import csv
+    import re
 
     import matplotlib
 
@@ -374,13 +391,16 @@ def _pessimism(results: Path) -> None:
     from pebl.io import atomic_path
 
     panels: dict[str, list[dict[str, np.ndarray]]] = {}
-    files = [
-        (path, algo)
-        for algo in ("pebl_sac", *VARIANTS)
-        for path in sorted((results / "metrics").glob(f"*_{algo}_seed*.csv"))
-    ]
-    for path, algo in files:
-        cell = path.stem.split(f"_{algo}_seed")[0]
+    # <task>-<kind>_<label>_seed<seed>.csv, label PEBL SAC or a variant, tagged or not
+    stem = re.compile(
+        rf"(?P<cell>.+)_(?P<label>(?:{'|'.join(('pebl_sac', *VARIANTS))})(?:-{TAG_PATTERN})?)"
+        r"_seed\d+"
+    )
+    for path in sorted((results / "metrics").glob("*.csv")):
+        match = stem.fullmatch(path.stem)
+        if match is None:
+            continue
+        cell, label = match["cell"], match["label"]
         with path.open() as f:
             rows = list(csv.DictReader(f))
         needed = (
@@ -396,7 +416,7 @@ def _pessimism(results: Path) -> None:
             continue
         present = needed + tuple(k for k in OPTIONAL_PESSIMISM if k in rows[0])
         cols = {k: np.array([float(r[k] or "nan") for r in rows]) for k in present}
-        panels.setdefault(f"{cell} {NAMES[algo]}", []).append(cols)
+        panels.setdefault(f"{cell} {display_name(label)}", []).append(cols)
     if not panels:
         return
     names = sorted(panels)

@@ -11,9 +11,13 @@ The thesis's PEBL SAC collapses on expert data (Table 7.2: 3.6 / 2.5 / 3.9 on ha
 hopper / walker2d), so each expert row also gives PEBL SAC's own score: whether pebl reproduces
 the collapse.
 
-The variant was chosen on development cells (``DEV_CELLS``: hopper medium and expert at seed
-0, where its weight, fixed beforehand at TD3+BC's published value, was first run); every other
-(task, seed) is a cell it was not chosen on. The table is written three times: development
+The variant's clone weight w is chosen on development cells (``DEV_CELLS``: hopper medium and
+expert at seed 0) by a rule fixed before any variant run finished (:func:`select_weight`):
+w = 0.4 (TD3+BC's published value, ``pebl_sac_bc``'s default) if it meets both targets there;
+otherwise w = 0.1 and w = 1.0 run on the same two cells (tagged runs, ``pebl_sac_bc-w0.1`` /
+``pebl_sac_bc-w1.0``) and the w with the highest min(expert score / 95, medium score / PEBL
+SAC's medium score) is chosen, ties to the smaller w. Every other (task, seed) is a cell the
+chosen w was not chosen on. The chosen run label's table is written three times: development
 cells, the cells it was not chosen on, and all seeds. Intervals are ``stats.bootstrap_ci`` over
 seeds (two seeds: their two values); the medium test uses the paired (same data set and seed)
 difference. A verdict is *unsettled* when one seed ran, its interval reaches the line, or a
@@ -26,7 +30,9 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from pathlib import Path
+from typing import Any
 
+from pebl.experiments.grid import run_label
 from pebl.experiments.stats import bootstrap_ci, format_interval, steps_text
 
 VARIANT = "pebl_sac_bc"
@@ -34,6 +40,10 @@ BASE = "pebl_sac"
 DEV_CELLS = frozenset({("hopper", 0)})  # (task, seed): both of its kinds
 EXPERT_GOAL = 95.0
 TOLERANCE = 0.05  # of PEBL SAC's |medium score|
+#: the selection rule's weights (fixed 2026-12-17, results/locomotion/README.md): the default
+#: first, the alternatives only where it misses a target on the development cells
+DEFAULT_WEIGHT = 0.4
+ALTERNATIVE_WEIGHTS = (0.1, 1.0)
 
 
 def task_and_kind(r: dict) -> tuple[str, str]:
@@ -42,15 +52,88 @@ def task_and_kind(r: dict) -> tuple[str, str]:
 
 
 def _scores(rows: Iterable[dict]) -> dict[tuple[str, str, str], dict[int, float]]:
-    """(task, kind, algo) -> seed -> final normalised score."""
+    """(task, kind, run label) -> seed -> final normalised score."""
     out: dict[tuple[str, str, str], dict[int, float]] = {}
     for r in rows:
         task, kind = task_and_kind(r)
         score = r.get("normalized_score")  # None where the return was not finite
-        out.setdefault((task, kind, r["algo"]), {})[int(r["seed"])] = (
+        out.setdefault((task, kind, run_label(r)), {})[int(r["seed"])] = (
             float("nan") if score is None else float(score)
         )
     return out
+
+
+def _weights(rows: Iterable[dict]) -> dict[float, str]:
+    """The variant's clone weight -> its run label, for the weights the rule knows. An
+    untagged ``pebl_sac_bc`` run has the default weight; where two labels share a weight, the
+    untagged one (then the first by name) stands for it."""
+    found: dict[float, set[str]] = {}
+    for r in rows:
+        if r["algo"] != VARIANT:
+            continue
+        weight = float(r.get("identity", {}).get("config", {}).get("bc_weight", DEFAULT_WEIGHT))
+        found.setdefault(weight, set()).add(run_label(r))
+    known = (DEFAULT_WEIGHT, *ALTERNATIVE_WEIGHTS)
+    return {
+        w: min(labels, key=lambda x: (x != VARIANT, x)) for w, labels in found.items() if w in known
+    }
+
+
+def _development(scores: dict, label: str) -> dict | None:
+    """A candidate's development-cell numbers and targets; None until both of its cells and
+    PEBL SAC's medium cell have run."""
+    ((task, seed),) = DEV_CELLS
+    expert = scores.get((task, "expert", label), {}).get(seed)
+    medium = scores.get((task, "medium", label), {}).get(seed)
+    base = scores.get((task, "medium", BASE), {}).get(seed)
+    if expert is None or medium is None or base is None:
+        return None
+    # medium / PEBL SAC's medium reads as a ratio only for a positive PEBL SAC score; at or
+    # below 0 the term is 1 where the variant scores at least as well, 0 where it does not
+    ratio = medium / base if base > 0 else (1.0 if medium >= base else 0.0)
+    return {
+        "expert": expert,
+        "medium": medium,
+        "base_medium": base,
+        "meets": expert >= EXPERT_GOAL and medium - base >= -TOLERANCE * abs(base),
+        "term": min(expert / EXPERT_GOAL, ratio),  # NaN for a NaN score: never chosen
+    }
+
+
+def select_weight(rows: Sequence[dict]) -> dict:
+    """The pre-registered choice of the variant's weight on the development cells.
+
+    ``status`` is ``pending`` (w = 0.4 or PEBL SAC's medium has not run there),
+    ``alternatives needed`` (w = 0.4 missed a target; w = 0.1 and 1.0 have not both run),
+    or ``chosen``. ``label`` is the run label the tables judge: the chosen one, else the
+    default's. ``candidates``: each known weight's development numbers (None: not run)."""
+    scores, weights = _scores(rows), _weights(rows)
+    candidates = [
+        {"weight": w, "label": weights.get(w), "dev": None}
+        for w in (DEFAULT_WEIGHT, *ALTERNATIVE_WEIGHTS)
+    ]
+    for c in candidates:
+        c["dev"] = _development(scores, c["label"]) if c["label"] else None
+    default = candidates[0]
+    out = {"label": default["label"] or VARIANT, "weight": DEFAULT_WEIGHT, "candidates": candidates}
+    if default["dev"] is None:
+        return {"status": "pending", **out}
+    if default["dev"]["meets"]:
+        return {"status": "chosen", "meets": True, "ranked": False, **out}
+    if any(c["dev"] is None for c in candidates):
+        return {"status": "alternatives needed", **out}
+    ranked = [c for c in candidates if c["dev"]["term"] == c["dev"]["term"]]  # drop NaN
+    if not ranked:
+        return {"status": "chosen", "meets": False, "ranked": False, **out}
+    best = max(ranked, key=lambda c: (c["dev"]["term"], -c["weight"]))  # ties: smaller w
+    return {
+        "status": "chosen",
+        "meets": best["dev"]["meets"],
+        "ranked": True,
+        **out,
+        "label": best["label"],
+        "weight": best["weight"],
+    }
 
 
 def _unsettled(interval: Sequence[float], line: float, seeds: int) -> bool:
@@ -101,12 +184,16 @@ def judge_medium(variant: dict[int, float], base: dict[int, float], seeds: set[i
     }
 
 
-def criteria(rows: Sequence[dict]) -> dict[str, list[dict]]:
-    """The three tables (``development``, ``held_out``, ``all_seeds``), each a list of
+def criteria(rows: Sequence[dict]) -> dict[str, Any]:
+    """The weight's ``selection`` (:func:`select_weight`) and, for the run label it names, the
+    three tables (``development``, ``held_out``, ``all_seeds``), each a list of
     ``{task, kind, role, ...verdict}`` sorted by task, expert before medium."""
     scores = _scores(rows)
-    tasks = sorted({task for task, _, algo in scores if algo == VARIANT})
-    out: dict[str, list[dict]] = {
+    selection = select_weight(rows)
+    variant_label = selection["label"]
+    tasks = sorted({task for task, _, label in scores if label == variant_label})
+    out: dict[str, Any] = {
+        "selection": selection,
         "development": [],
         "held_out": [],
         "all_seeds": [],
@@ -114,7 +201,7 @@ def criteria(rows: Sequence[dict]) -> dict[str, list[dict]]:
     }
     for task in tasks:
         for kind, judge in (("expert", judge_expert), ("medium", judge_medium)):
-            variant = scores.get((task, kind, VARIANT), {})
+            variant = scores.get((task, kind, variant_label), {})
             base = scores.get((task, kind, BASE), {})
             seeds = set(variant) | set(base)
             dev = {s for s in seeds if (task, s) in DEV_CELLS}
@@ -155,7 +242,60 @@ def _table(cells: list[dict]) -> list[str]:
     return lines
 
 
-def criteria_markdown(tables: dict[str, list[dict]], steps: Sequence[int]) -> str:
+def _status(sel: dict) -> str:
+    w = f"w = {sel['weight']:g} (`{sel['label']}`)"
+    if sel["status"] == "pending":
+        return (
+            f"Not chosen yet: {w} or PEBL SAC's medium run has not finished on both "
+            "development cells. The tables below judge w = 0.4 so far."
+        )
+    if sel["status"] == "alternatives needed":
+        runs = " and ".join(f"w = {c['weight']:g}" for c in sel["candidates"] if c["dev"] is None)
+        return (
+            f"w = {DEFAULT_WEIGHT:g} missed a target on the development cells, so the rule runs "
+            f"{runs} there next (`pebl experiment locomotion --profile small --tasks hopper "
+            "--kinds medium,expert --algos pebl_sac_bc --seeds 0 --set bc_weight=W --tag wW`). "
+            "The tables below judge w = 0.4 until then."
+        )
+    how = (
+        "the highest min(expert / 95, medium / PEBL SAC's medium) of the three"
+        if sel["ranked"]
+        else "it met both targets"
+        if sel["meets"]
+        else "no weight has a finite score"
+    )
+    verdict = "" if sel["meets"] else " It does not meet both targets there either."
+    return f"Chosen: {w}: {how}.{verdict} The tables below judge it."
+
+
+def selection_markdown(sel: dict) -> list[str]:
+    """The weight's selection on the development cells: each known weight's numbers."""
+    lines = [
+        "## The clone weight's selection (development cells)",
+        "",
+        "The rule, fixed on 2026-12-17 before any `pebl_sac_bc` run finished: w = 0.4 first;",
+        "if it misses a target on the development cells, w = 0.1 and w = 1.0 run there and the",
+        "w with the highest min(expert / 95, medium / PEBL SAC's medium) is chosen, ties to the",
+        "smaller w. The chosen w then runs unchanged on every other cell.",
+        "",
+        "| w | run label | expert | medium | PEBL SAC medium | meets both | min(expert / 95, "
+        "medium / PEBL SAC) |",
+        "|---:|---|---:|---:|---:|:---:|---:|",
+    ]
+    for c in sel["candidates"]:
+        d = c["dev"]
+        label = f"`{c['label']}`" if c["label"] else "—"
+        if d is None:
+            lines.append(f"| {c['weight']:g} | {label} | — | — | — | not run | — |")
+            continue
+        lines.append(
+            f"| {c['weight']:g} | {label} | {d['expert']:.1f} | {d['medium']:.1f} | "
+            f"{d['base_medium']:.1f} | {'yes' if d['meets'] else 'no'} | {d['term']:.3f} |"
+        )
+    return [*lines, "", _status(sel), ""]
+
+
+def criteria_markdown(tables: dict[str, Any], steps: Sequence[int]) -> str:
     lines = [
         f"# PEBL SAC+BC ({VARIANT}) against the expert-data goal, "
         f"{steps_text(steps)} gradient steps",
@@ -169,6 +309,7 @@ def criteria_markdown(tables: dict[str, list[dict]], steps: Sequence[int]) -> st
         "the line.",
         "",
     ]
+    lines += selection_markdown(tables["selection"])
     sections = (
         ("development", "Development cells (hopper, seed 0: where the variant was chosen)"),
         ("held_out", "Cells the variant was not chosen on (every other task and seed)"),
@@ -189,12 +330,13 @@ def criteria_markdown(tables: dict[str, list[dict]], steps: Sequence[int]) -> st
 
 def write_criteria(rows: Sequence[dict], results: Path) -> int:
     """``criteria.md`` / ``criteria.json`` under ``results``; returns the number of cells in
-    the all-seeds table. Where no variant run exists, stale files are removed."""
+    the all-seeds table. Where no variant run (at any weight) exists, stale files are
+    removed."""
     from pebl.io import atomic_path, write_json
 
     tables = criteria(rows)
     md, js = results / "criteria.md", results / "criteria.json"
-    if not tables["all_seeds"] and not tables["not_judged"]:
+    if not any(r["algo"] == VARIANT for r in rows):
         md.unlink(missing_ok=True)
         js.unlink(missing_ok=True)
         return 0
@@ -205,4 +347,4 @@ def write_criteria(rows: Sequence[dict], results: Path) -> int:
     return len(tables["all_seeds"])
 
 
-__all__ = ["criteria", "judge_expert", "judge_medium", "write_criteria"]
+__all__ = ["criteria", "judge_expert", "judge_medium", "select_weight", "write_criteria"]
