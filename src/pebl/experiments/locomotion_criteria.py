@@ -108,14 +108,18 @@ def select_weight(rows: Sequence[dict]) -> dict:
     or ``chosen``. ``label`` is the run label the tables judge: the chosen one, else the
     default's. ``candidates``: each known weight's development numbers (None: not run)."""
     scores, weights = _scores(rows), _weights(rows)
-    candidates = [
+    candidates: list[dict[str, Any]] = [
         {"weight": w, "label": weights.get(w), "dev": None}
         for w in (DEFAULT_WEIGHT, *ALTERNATIVE_WEIGHTS)
     ]
     for c in candidates:
         c["dev"] = _development(scores, c["label"]) if c["label"] else None
     default = candidates[0]
-    out = {"label": default["label"] or VARIANT, "weight": DEFAULT_WEIGHT, "candidates": candidates}
+    out: dict[str, Any] = {
+        "label": default["label"] or VARIANT,
+        "weight": DEFAULT_WEIGHT,
+        "candidates": candidates,
+    }
     if default["dev"] is None:
         return {"status": "pending", **out}
     if default["dev"]["meets"]:
