@@ -329,7 +329,9 @@ def _curves(rows: list[dict], results: Path) -> None:
     cols = min(3, len(panels))
     nrows = (len(panels) + cols - 1) // cols
     fig, axes = plt.subplots(nrows, cols, figsize=(4.6 * cols, 3.4 * nrows), squeeze=False)
-    labels = sorted({run_label(r) for r in rows}, key=_label_order)
+    # each algorithm keeps its colour from figure to figure; ablations take the next ones
+    tagged = sorted({run_label(r) for r in rows} - set(ALGOS + VARIANTS), key=_label_order)
+    labels = [*ALGOS, *VARIANTS, *tagged]
     for ax, (task, kind) in zip(axes.flat, panels, strict=False):
         for i, label in enumerate(labels):
             curves = []
