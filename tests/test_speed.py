@@ -246,3 +246,19 @@ def test_precision_auto_picks_bf16_only_where_native(monkeypatch):
     flags = cpuinfo.read_text() if cpuinfo.exists() else ""
     native = "avx512_bf16" in flags or "amx_bf16" in flags
     assert speed.native_bf16("cpu") is native
+
+
+def test_chunked_table_writes_every_chunk_in_place_with_the_chunks_values():
+    from pebl.speed import chunked_table
+
+    x = torch.randn(3, 10, 2)
+    seen = []
+
+    def compute(rows):
+        seen.append((rows.start, rows.stop))
+        return x[:, rows] * 2
+
+    torch.testing.assert_close(chunked_table(compute, 10, 4), x * 2, rtol=0, atol=0)
+    assert seen == [(0, 4), (4, 8), (8, 10)]  # the last chunk stops at the rows
+    with pytest.raises(ValueError, match="no rows"):
+        chunked_table(compute, 0, 4)

@@ -133,6 +133,28 @@ def keep_freed_memory() -> bool:
     return ok
 
 
+def chunked_table(compute: Callable[[slice], Tensor], rows: int, chunk: int) -> Tensor:
+    """A per-transition table ``[K, rows, ...]`` from ``compute(rows slice) -> [K, n, ...]``,
+    chunk by chunk, each chunk written into a table allocated at the first one.
+
+    Not a list of chunks concatenated at the end: with freed memory kept for reuse
+    (:func:`keep_freed_memory`), each kept chunk is carved from a hole a freed activation left,
+    which then no longer fits the next chunk's activation, so the heap grows by about an
+    activation a chunk. PEBL SAC's prior table over 1M transitions (16 MB activations a
+    512-row chunk) grew a process to 23 GB that way; written in place it peaks at its size.
+    The values are those of the chunks, bit for bit."""
+    table: Tensor | None = None
+    for start in range(0, rows, chunk):
+        part = slice(start, min(start + chunk, rows))
+        values = compute(part)
+        if table is None:
+            table = values.new_empty(values.shape[0], rows, *values.shape[2:])
+        table[:, part] = values
+    if table is None:
+        raise ValueError("chunked_table: no rows")
+    return table
+
+
 def in_float32(forward: Callable[[Tensor], Tensor], x: Tensor) -> Tensor:
     """``forward(x)`` in float32 even under bf16 autocast: for output layers, whose values,
     logits and log-stds feed targets, losses and log-probabilities. Q-values are a head plus

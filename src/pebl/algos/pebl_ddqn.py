@@ -61,6 +61,7 @@ from pebl.data import Batch, Transitions
 from pebl.errors import PeblError
 from pebl.nets.ensemble import ensemble_mean_std
 from pebl.nets.qnets import EnsembleQNetwork
+from pebl.speed import chunked_table
 
 
 def supported(logits: Tensor, threshold: float) -> Tensor:
@@ -241,13 +242,14 @@ class PeblDDQN(Algorithm):
         if self._target_version != version:
             self._target_table = None  # free the old table before building the new one
             _, prior_next = self.cached_priors(torch.arange(len(self._data)))
-            chunks = []
-            for start in range(0, len(self._data), 4096):
-                rows = slice(start, start + 4096)
-                next_obs = self._data.next_observations[rows].to(self.device)
+            data, target = self._data, self.fast(self.target_values)
+
+            def compute(rows: slice) -> Tensor:
                 prior = None if prior_next is None else prior_next[:, rows]
-                chunks.append(self.fast(self.target_values)(next_obs, prior))
-            self._target_table, self._target_version = torch.cat(chunks, dim=1), version
+                return target(data.next_observations[rows].to(self.device), prior)
+
+            table = chunked_table(compute, len(data), 4096)
+            self._target_table, self._target_version = table, version
         assert self._target_table is not None
         return self._target_table[:, index]
 
@@ -269,8 +271,9 @@ class PeblDDQN(Algorithm):
             return None, None
 
         def table(observations: Tensor) -> Tensor:
-            chunks = [self.q.prior_values(o) for o in observations.split(4096)]
-            return torch.cat(chunks, dim=1)
+            return chunked_table(
+                lambda rows: self.q.prior_values(observations[rows]), len(observations), 4096
+            )
 
         tables = self.data_table(
             lambda data: (table(data.observations), table(data.next_observations))

@@ -34,6 +34,7 @@ from torch import Tensor, nn
 from pebl.errors import PeblError
 from pebl.nets.ensemble import EnsembleMLP, RandomizedPriorEnsemble
 from pebl.nets.qnets import mlp
+from pebl.speed import chunked_table
 
 
 class ReLU(nn.Module):
@@ -204,22 +205,19 @@ class CriticEnsemble(nn.Module):
 
         512 rows a chunk keep PEBL SAC's activations (30 x 512 x 256 floats, 16 MB) below
         glibc's 32 MB mmap threshold, so their memory is reused (``pebl.speed.keep_freed_memory``);
-        4096-row chunks (126 MB) were mapped and faulted in afresh each time, twice as slow. The
-        table is allocated first and each chunk written into it: a chunk's result kept as its
-        own block would be carved from a freed activation's hole, which then no longer fits the
-        next chunk's activation, and the heap grew by ~16 MB a chunk (3.4 GB over 100 000 rows;
-        a 1M-row run was killed at 23 GB). Each row's values do not depend on the chunk (equal
-        bit for bit from 7 to 4096 rows here)."""
+        4096-row chunks (126 MB) were mapped and faulted in afresh each time, twice as slow.
+        The chunks are written into one table (``pebl.speed.chunked_table``: concatenated at
+        the end they fragmented the heap, 23 GB over 1M rows). Each row's values do not depend
+        on the chunk (equal bit for bit from 7 to 4096 rows here)."""
         if not isinstance(self.net, RandomizedPriorEnsemble):
             raise ValueError("prior_table: this critic has no priors")
-        rows = obs.shape[0]
-        table = torch.empty(self.critics * self.heads, rows, device=obs.device)
+        prior = self.net.prior
+
+        def compute(rows: slice) -> Tensor:
+            return prior(torch.cat([obs[rows], action[rows]], dim=-1).float())[..., 0]
+
         with torch.autocast(obs.device.type, enabled=False):
-            for start in range(0, rows, chunk):
-                part = slice(start, min(start + chunk, rows))
-                pairs = torch.cat([obs[part], action[part]], dim=-1).float()
-                table[:, part] = self.net.prior(pairs)[..., 0]
-        return table
+            return chunked_table(compute, obs.shape[0], chunk)
 
 
 # ---------------------------------------------------------------------------------------------
