@@ -354,6 +354,38 @@ def test_make_data_summary_sets_the_data_beside_d4rls_average(tmp_path):
     table = (record.parent / "summary.md").read_text()
     row = next(line for line in table.splitlines() if line.startswith("| hopper-random"))
     assert f"{r['episode_return_mean']:.1f}" in row and "18.4" in row
+    # the data's own discounted returns to go, what pessimism.md sets a value estimate beside
+    from pebl.data import load_dataset
+
+    data = load_dataset(out)
+    assert r["return_to_go_gamma"] == 0.99
+    assert r["return_to_go_max"] >= r["return_to_go_mean"] > 0  # hopper's reward is > 0
+    assert f"{r['return_to_go_mean']:.1f} / {r['return_to_go_max']:.1f} |" in row
+    record.write_text(json.dumps({k: v for k, v in r.items() if "return_to_go" not in k}))
+    from pebl.collect.datasets import add_return_to_go
+
+    assert add_return_to_go(record)["return_to_go_mean"] == r["return_to_go_mean"]
+    again = json.loads(record.read_text())
+    assert again["return_to_go_added_by"] and again["size"] == len(data) == r["size"]
+
+
+def test_discounted_returns_to_go_restart_at_terminals_and_timeouts():
+    """Each transition's discounted return to its episode's end, against a loop over the
+    rows: episodes end at a terminal or a timeout, and the last one with the data."""
+    from pebl.collect.locomotion import discounted_returns_to_go
+
+    rng = np.random.default_rng(0)
+    rewards = rng.normal(size=3000)
+    ends = rng.random(3000) < 0.01
+    ends[-1] = False  # the data stops inside an episode
+    expected, acc = np.zeros(3000), 0.0
+    for i in range(2999, -1, -1):
+        acc = rewards[i] + (0.0 if ends[i] else 0.99 * acc)
+        expected[i] = acc
+    got = discounted_returns_to_go(rewards, ends, 0.99)
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-9)
+    tiny = discounted_returns_to_go(np.array([1.0, 2, 3, 4]), np.array([0, 1, 0, 0], bool), 0.5)
+    np.testing.assert_allclose(tiny, [2.0, 2.0, 5.0, 4.0])
 
 
 def test_medium_replay_regenerates_from_the_committed_log_prefix(tmp_path):

@@ -106,8 +106,11 @@ def test_unknown_kind_or_task_is_one_line_before_any_work(tmp_path, capsys):
 def test_pessimism_panels_keep_pebl_sac_and_its_variant_apart(tmp_path):
     from pebl.experiments.locomotion import _pessimism
 
-    metrics = tmp_path / "metrics"
-    metrics.mkdir()
+    results = tmp_path / "small"  # results/locomotion/<profile>, the records in ../datasets
+    metrics = results / "metrics"
+    metrics.mkdir(parents=True)
+    (tmp_path / "datasets").mkdir()
+    (tmp_path / "datasets" / "hopper-expert.json").write_text('{"return_to_go_mean": 7.25}')
     header = "step,c_pi,sigma_data,sigma_policy,q_data_mean,q_policy_mean,lower_policy_mean\n"
     for name, c_pi in (("pebl_sac", 2.0), ("pebl_sac_bc", 0.5), ("sac", 9.0)):
         rows = "".join(f"{s},{c_pi},1.0,1.5,10.0,12.0,11.0\n" for s in range(0, 100, 10))
@@ -117,9 +120,10 @@ def test_pessimism_panels_keep_pebl_sac_and_its_variant_apart(tmp_path):
     (metrics / "hopper-medium_pebl_sac_bc_seed0.csv").write_text(
         header.replace("\n", ",action_gap\n") + rows
     )
-    _pessimism(tmp_path)
-    table = (tmp_path / "pessimism.md").read_text()
-    assert "| hopper-expert PEBL SAC | 1 | 90 | 2 | 1.5 | +2 | +1 | — |" in table
+    _pessimism(results)
+    table = (results / "pessimism.md").read_text()
+    assert "| hopper-expert PEBL SAC | 1 | 90 | 2 | 1.5 | +2 | +1 | — | 10 | 7.25 |" in table
     assert "| hopper-expert PEBL SAC+BC | 1 | 90 | 0.5 |" in table
-    assert "| hopper-medium PEBL SAC+BC | 1 | 90 | 0.5 | 1.5 | +2 | +1 | 0.02 |" in table
+    # no record of hopper-medium's data set: its return to go is not known
+    assert "| hopper-medium PEBL SAC+BC | 1 | 90 | 0.5 | 1.5 | +2 | +1 | 0.02 | 10 | — |" in table
     assert "| hopper-expert SAC " not in table  # SAC has no ensemble

@@ -167,9 +167,45 @@ def write_dataset_summary(data: Transitions, out: str | Path, summary: str | Pat
     if d4rl is not None:
         record["d4rl_v2_episode_return_mean"] = d4rl
         record["d4rl_v2_normalized_score"] = normalized_score(str(data.attrs["env"]), d4rl)
-    write_json(summary, record)
+    write_json(summary, record | return_to_go_fields(data))
     write_summary_table(summary.parent)
     return summary
+
+
+#: the discount of the data set's returns-to-go in its record: the algorithms' default
+RETURN_TO_GO_GAMMA = 0.99
+
+
+def return_to_go_fields(data: Transitions) -> dict:
+    """``return_to_go_mean`` / ``_max``: the data's discounted return from each transition to
+    its episode's end (``collect.locomotion.discounted_returns_to_go``, gamma 0.99), averaged
+    over the transitions: what a value estimate at the data's own actions is checked against
+    (``pessimism.md``). Cut at timeouts, so a lower bound where an episode timed out."""
+    from pebl.collect.locomotion import discounted_returns_to_go
+
+    ends = (data.terminals | data.timeouts).numpy()
+    g = discounted_returns_to_go(data.rewards.numpy(), ends, RETURN_TO_GO_GAMMA)
+    return {
+        "return_to_go_gamma": RETURN_TO_GO_GAMMA,
+        "return_to_go_mean": float(g.mean()),
+        "return_to_go_max": float(g.max()),
+    }
+
+
+def add_return_to_go(summary: str | Path) -> dict:
+    """Add :func:`return_to_go_fields` to an existing data-set record, from the file it names
+    (records written before the fields existed); the rest of the record stays as written."""
+    import json
+
+    from pebl.data import load_dataset
+    from pebl.io import write_json
+
+    summary = Path(summary)
+    record = json.loads(summary.read_text())
+    fields = return_to_go_fields(load_dataset(record["file"]))
+    fields["return_to_go_added_by"] = "pebl.collect.datasets.add_return_to_go"
+    write_json(summary, record | fields)
+    return fields
 
 
 def write_summary_table(folder: str | Path) -> Path:
@@ -193,11 +229,13 @@ def write_summary_table(folder: str | Path) -> Path:
 
     lines = [
         "Generated data sets: mean episode return (normalised score) beside D4RL's -v2 file of",
-        "the same name where there is one. Rebuilt by `pebl make-data ... --summary`.",
+        "the same name where there is one, and each transition's discounted return to its",
+        "episode's end (what a value estimate at the data's actions is checked against; cut",
+        "at timeouts). Rebuilt by `pebl make-data ... --summary`.",
         "",
         "| data set | transitions | episodes | mean return (normalised) | D4RL -v2 (normalised) "
-        "| policy step | seed |",
-        "|---|---:|---:|---:|---:|---:|---:|",
+        "| policy step | seed | return to go, γ 0.99 (mean / max) |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         ours = f"{num(r.get('episode_return_mean'))} ({num(r.get('normalized_score'))})"
@@ -206,7 +244,8 @@ def write_summary_table(folder: str | Path) -> Path:
         lines.append(
             f"| {r.get('dataset', r.get('env'))} | {r.get('size', '—')} | "
             f"{r.get('episodes', '—')} | {ours} | {theirs} | {r.get('policy_step') or '—'} | "
-            f"{r.get('seed', '—')} |"
+            f"{r.get('seed', '—')} | {num(r.get('return_to_go_mean'))} / "
+            f"{num(r.get('return_to_go_max'))} |"
         )
     out = folder / "summary.md"
     with atomic_path(out) as tmp:

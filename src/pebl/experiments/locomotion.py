@@ -393,6 +393,7 @@ def _pessimism(results: Path) -> None:
     from pebl.io import atomic_path
 
     panels: dict[str, list[dict[str, np.ndarray]]] = {}
+    cell_of: dict[str, str] = {}
     # <task>-<kind>_<label>_seed<seed>.csv, label PEBL SAC or a variant, tagged or not
     stem = re.compile(
         rf"(?P<cell>.+)_(?P<label>(?:{'|'.join(('pebl_sac', *VARIANTS))})(?:-{TAG_PATTERN})?)"
@@ -419,6 +420,7 @@ def _pessimism(results: Path) -> None:
         present = needed + tuple(k for k in OPTIONAL_PESSIMISM if k in rows[0])
         cols = {k: np.array([float(r[k] or "nan") for r in rows]) for k in present}
         panels.setdefault(f"{cell} {display_name(label)}", []).append(cols)
+        cell_of[f"{cell} {display_name(label)}"] = cell
     if not panels:
         return
     names = sorted(panels)
@@ -450,7 +452,7 @@ def _pessimism(results: Path) -> None:
         bottom.axhline(0.0, color="grey", lw=0.6, ls=":")
         bottom.set(xlabel="gradient steps")
         bottom.legend(fontsize=7)
-    write_pessimism_table(panels, results)
+    write_pessimism_table(panels, results, data_returns_to_go(cell_of, results))
     axes[0, 0].set_ylabel("pessimism")
     axes[1, 0].set_ylabel("value gap")
     fig.suptitle("PEBL SAC during training: its pessimism at the actor's actions", fontsize=10)
@@ -460,11 +462,32 @@ def _pessimism(results: Path) -> None:
     plt.close(fig)
 
 
-def write_pessimism_table(panels: dict[str, list[dict[str, Any]]], results: Path) -> None:
+def data_returns_to_go(cell_of: dict[str, str], results: Path) -> dict[str, float]:
+    """Panel name -> its data set's mean discounted return to go (``return_to_go_mean`` of
+    the data-set record ``<results>/../datasets/<task>-<kind>.json``), where recorded."""
+    out = {}
+    for name, cell in cell_of.items():
+        record = results.parent / "datasets" / f"{cell}.json"
+        try:
+            value = json.loads(record.read_text()).get("return_to_go_mean")
+        except (OSError, ValueError, AttributeError):
+            continue
+        if isinstance(value, int | float):
+            out[name] = float(value)
+    return out
+
+
+def write_pessimism_table(
+    panels: dict[str, list[dict[str, Any]]],
+    results: Path,
+    returns_to_go: dict[str, float] | None = None,
+) -> None:
     """``pessimism.md``: the quantities ``pessimism.png`` draws, averaged over the last tenth of
     the logged steps and over seeds (missing values skipped), one row per (data set,
-    algorithm), and the actor's squared distance to the data's action (``action_gap``) where
-    every seed logged it."""
+    algorithm); the actor's squared distance to the data's action (``action_gap``) where
+    every seed logged it; and the ensemble's mean value at the data's actions beside the
+    data's own mean discounted return to go (``returns_to_go``, from the data set's record):
+    a value far above every return the data reached is over-estimation on the data itself."""
     import numpy as np
 
     from pebl.io import atomic_path
@@ -474,8 +497,9 @@ def write_pessimism_table(panels: dict[str, list[dict[str, Any]]], results: Path
         "steps and over seeds (the curves: `pessimism.png`).",
         "",
         "| data set, algorithm | seeds | steps | C_π | σ(π) / σ(data) | μ(s, π) − μ(s, a_data) "
-        "| (μ − C_π σ)(s, π) − μ(s, a_data) | (π(s) − a_data)² |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|",
+        "| (μ − C_π σ)(s, π) − μ(s, a_data) | (π(s) − a_data)² | μ(s, a_data) | the data's "
+        "return to go |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for name in sorted(panels):
         runs = panels[name]
@@ -487,10 +511,12 @@ def write_pessimism_table(panels: dict[str, list[dict[str, Any]]], results: Path
 
         ratio = last("sigma_policy") / last("sigma_data")
         gap = f"{last('action_gap'):.3g}" if all("action_gap" in r for r in runs) else "—"
+        g = (returns_to_go or {}).get(name)
         lines.append(
             f"| {name} | {len(runs)} | {int(runs[0]['step'][n - 1])} | {last('c_pi'):.3g} | "
             f"{ratio:.3g} | {last('q_policy_mean') - last('q_data_mean'):+.3g} | "
-            f"{last('lower_policy_mean') - last('q_data_mean'):+.3g} | {gap} |"
+            f"{last('lower_policy_mean') - last('q_data_mean'):+.3g} | {gap} | "
+            f"{last('q_data_mean'):.4g} | {'—' if g is None else f'{g:.4g}'} |"
         )
     with atomic_path(results / "pessimism.md") as tmp:
         tmp.write_text("\n".join(lines) + "\n")
