@@ -386,6 +386,9 @@ def test_discounted_returns_to_go_restart_at_terminals_and_timeouts():
     np.testing.assert_allclose(got, expected, rtol=0, atol=1e-9)
     tiny = discounted_returns_to_go(np.array([1.0, 2, 3, 4]), np.array([0, 1, 0, 0], bool), 0.5)
     np.testing.assert_allclose(tiny, [2.0, 2.0, 5.0, 4.0])
+    # one 20 000-step episode (a MinAtar stream has no ends): exact far past 1 000 steps
+    long = discounted_returns_to_go(np.ones(20_000), np.zeros(20_000, bool), 0.99)
+    np.testing.assert_allclose(long, (1 - 0.99 ** np.arange(20_000, 0, -1)) / 0.01, rtol=1e-12)
 
 
 def test_medium_replay_regenerates_from_the_committed_log_prefix(tmp_path):

@@ -118,7 +118,8 @@ def test_medium_cells_without_pebl_sac_are_listed_not_dropped(tmp_path):
 def weighted(weight, tag, task, kind, seed, score):
     """A tagged ``pebl_sac_bc`` run at clone weight ``weight`` (``--set bc_weight=W --tag T``)."""
     r = result("pebl_sac_bc", task, kind, seed, score)
-    return {**r, "tag": tag, "identity": {"config": {"bc_weight": weight}}}
+    overrides = {"bc_weight": str(weight)}
+    return {**r, "tag": tag, "overrides": overrides, "identity": {"config": {"bc_weight": weight}}}
 
 
 def dev_rows(expert, medium, base_medium=50.0):
@@ -201,3 +202,38 @@ def test_the_choice_waits_for_pebl_sacs_medium_run():
     sel = select_weight(data)
     assert sel["status"] == "pending" and sel["label"] == "pebl_sac_bc"
     assert "Not chosen yet" in criteria_markdown_of(data)
+
+
+def test_a_weight_with_a_non_finite_score_is_never_chosen_and_other_ablations_do_not_count():
+    from pebl.experiments.locomotion_criteria import select_weight
+
+    data = dev_rows(expert=50.0, medium=40.0)  # w = 0.4: min(0.53, 0.8)
+    data += [weighted(0.1, "w0.1", "hopper", "expert", 0, 100.0)]
+    data += [weighted(0.1, "w0.1", "hopper", "medium", 0, None)]  # its return was not finite
+    data += [
+        weighted(1.0, "w1.0", "hopper", k, 0, 60.0 if k == "expert" else 45.0)
+        for k in ("expert", "medium")
+    ]
+    sel = select_weight(data)
+    assert sel["label"] == "pebl_sac_bc-w1.0"  # min(0.63, 0.9), not the NaN run's 1.05
+    (nan_run,) = [c for c in sel["candidates"] if c["weight"] == 0.1]
+    assert not nan_run["dev"]["meets"]
+    # an ablation that changes more than the weight is another learner: not w = 0.1's run
+    other = [
+        {
+            **weighted(0.1, "lr1e-4", "hopper", k, 0, 200.0),
+            "overrides": {"bc_weight": "0.1", "actor_learning_rate": "1e-4"},
+        }
+        for k in ("expert", "medium")
+    ]
+    assert select_weight(data + other)["label"] == "pebl_sac_bc-w1.0"
+    # PEBL SAC's own medium score not finite: no weight can be ranked
+    lost = [
+        r if r["algo"] != "pebl_sac" or r["kind"] != "medium" else {**r, "normalized_score": None}
+        for r in data
+    ]
+    lost = [r for r in lost if r.get("tag") != "w0.1" or r["kind"] == "expert"]
+    lost += [weighted(0.1, "w0.1", "hopper", "medium", 0, 30.0)]
+    unranked = select_weight(lost)
+    assert unranked["status"] == "unranked" and unranked["label"] == "pebl_sac_bc"
+    assert "cannot rank" in criteria_markdown_of(lost)

@@ -136,22 +136,20 @@ def episode_returns(rewards: np.ndarray, ends: np.ndarray) -> np.ndarray:
 
 
 def discounted_returns_to_go(rewards: np.ndarray, ends: np.ndarray, gamma: float) -> np.ndarray:
-    """Each transition's discounted return to the end of its episode, ``G_t = sum_k gamma^k
-    r_{t+k}`` (float64), the data in file order, episodes ending at ``ends`` (terminal or
+    """Each transition's discounted return to the end of its episode, ``G_t = r_t + gamma
+    G_{t+1}`` (float64), the data in file order, episodes ending at ``ends`` (terminal or
     timeout flags; a final episode without one ends with the data). At a timeout the episode
     was cut, so there ``G`` is a lower bound of the return the policy would have gone on to.
-    Within an episode of position p: ``G_t = (sum_{p' >= p} gamma^p' r) / gamma^p``, from one
-    reverse cumulative sum over the file: within ~1e-5 of a loop over 1M hopper transitions
-    (episodes up to D4RL's 1 000 steps: gamma^-1000 ~ 2e4 at 0.99)."""
-    rewards = np.asarray(rewards, dtype=np.float64)
-    n = len(rewards)
-    starts = np.concatenate([[0], np.flatnonzero(ends[:-1]) + 1]) if n else np.zeros(0, int)
-    position = np.arange(n) - np.repeat(starts, np.diff(np.append(starts, n)))
-    scaled = rewards * gamma**position
-    tail = np.cumsum(scaled[::-1])[::-1]  # sum over j >= t of the whole file
-    episode = np.repeat(np.arange(len(starts)), np.diff(np.append(starts, n)))
-    after = np.append(tail[starts[1:]], 0.0)[episode]  # the part of later episodes
-    return (tail - after) / gamma**position
+    The recursion itself, row by row (~0.5 s over 1M rows): exact for episodes of any length,
+    where a cumulative sum rescaled by gamma^-t loses its digits past ~1 000 steps."""
+    returns, acc = [], 0.0
+    flags = np.asarray(ends, dtype=bool).tolist()
+    for r, end in zip(
+        reversed(np.asarray(rewards, np.float64).tolist()), reversed(flags), strict=True
+    ):
+        acc = r + (0.0 if end else gamma * acc)
+        returns.append(acc)
+    return np.array(returns[::-1], dtype=np.float64)
 
 
 def medium_replay(run_dir: Path, task: str, medium_step: int) -> dict[str, np.ndarray]:

@@ -256,7 +256,7 @@ def aggregate(results: Path) -> dict:
     with atomic_path(results / "summary.md") as tmp:
         tmp.write_text(summary_table(summary))
     _curves(rows, results)
-    _pessimism(results)
+    _pessimism(results, {task_and_kind(r): r["dataset"].get("name") for r in rows})
     judged = write_criteria(rows, results)
     return {"cells": len(summary), "runs": len(rows), "criteria": judged}
 
@@ -374,13 +374,14 @@ def _curves(rows: list[dict], results: Path) -> None:
 OPTIONAL_PESSIMISM = ("action_gap",)
 
 
-def _pessimism(results: Path) -> None:
+def _pessimism(results: Path, datasets: dict[tuple[str, str], str | None] | None = None) -> None:
     """``pessimism.png`` (where PEBL SAC or its variant ran): its training metrics per data set
     and algorithm, mean over seeds. Top: C_pi and sigma at the actor's actions over sigma at
     the data's; bottom: the ensemble mean at the actor's actions minus at the data's, and its
     lower bound minus the data's mean. What the expert-data failure is read from (thesis
     §7.3): a policy that leaves the data where the spread does not grow shows sigma ratio ~1
-    and a rising value gap."""
+    and a rising value gap. ``datasets``: (task, kind) -> the data set's name the runs used,
+    whose record gives the data's return to go."""
     import csv
     import re
 
@@ -452,7 +453,7 @@ def _pessimism(results: Path) -> None:
         bottom.axhline(0.0, color="grey", lw=0.6, ls=":")
         bottom.set(xlabel="gradient steps")
         bottom.legend(fontsize=7)
-    write_pessimism_table(panels, results, data_returns_to_go(cell_of, results))
+    write_pessimism_table(panels, results, data_returns_to_go(cell_of, results, datasets or {}))
     axes[0, 0].set_ylabel("pessimism")
     axes[1, 0].set_ylabel("value gap")
     fig.suptitle("PEBL SAC during training: its pessimism at the actor's actions", fontsize=10)
@@ -462,17 +463,23 @@ def _pessimism(results: Path) -> None:
     plt.close(fig)
 
 
-def data_returns_to_go(cell_of: dict[str, str], results: Path) -> dict[str, float]:
+def data_returns_to_go(
+    cell_of: dict[str, str], results: Path, datasets: dict[tuple[str, str], str | None]
+) -> dict[str, float]:
     """Panel name -> its data set's mean discounted return to go (``return_to_go_mean`` of
-    the data-set record ``<results>/../datasets/<task>-<kind>.json``), where recorded."""
+    the data-set record ``<results>/../datasets/<task>-<kind>.json``), where recorded for the
+    file the runs trained on (``datasets``: (task, kind) -> that file's name): a record of
+    another size (the ``tiny`` profile's 2 000 rows) is not that data set's."""
     out = {}
     for name, cell in cell_of.items():
+        task, _, kind = cell.partition("-")
         record = results.parent / "datasets" / f"{cell}.json"
         try:
-            value = json.loads(record.read_text()).get("return_to_go_mean")
+            r = json.loads(record.read_text())
+            value, file = r.get("return_to_go_mean"), Path(str(r.get("file"))).stem
         except (OSError, ValueError, AttributeError):
             continue
-        if isinstance(value, int | float):
+        if isinstance(value, int | float) and file == datasets.get((task, kind)):
             out[name] = float(value)
     return out
 

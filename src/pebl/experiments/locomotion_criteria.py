@@ -28,6 +28,7 @@ variant ran but PEBL SAC has none of its seeds yet are listed as not judged.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -64,12 +65,15 @@ def _scores(rows: Iterable[dict]) -> dict[tuple[str, str, str], dict[int, float]
 
 
 def _weights(rows: Iterable[dict]) -> dict[float, str]:
-    """The variant's clone weight -> its run label, for the weights the rule knows. An
-    untagged ``pebl_sac_bc`` run has the default weight; where two labels share a weight, the
-    untagged one (then the first by name) stands for it."""
+    """The variant's clone weight -> its run label, for the weights the rule knows: an
+    untagged ``pebl_sac_bc`` run (the default weight), or a tagged one whose only ``--set``
+    is ``bc_weight`` (an ablation that changes anything else is another learner). Where two
+    labels share a weight, the untagged one (then the first by name) stands for it."""
     found: dict[float, set[str]] = {}
     for r in rows:
-        if r["algo"] != VARIANT:
+        if r["algo"] != VARIANT or (
+            r.get("tag") and set(r.get("overrides") or {}) != {"bc_weight"}
+        ):
             continue
         weight = float(r.get("identity", {}).get("config", {}).get("bc_weight", DEFAULT_WEIGHT))
         found.setdefault(weight, set()).add(run_label(r))
@@ -88,6 +92,15 @@ def _development(scores: dict, label: str) -> dict | None:
     base = scores.get((task, "medium", BASE), {}).get(seed)
     if expert is None or medium is None or base is None:
         return None
+    if not all(math.isfinite(x) for x in (expert, medium, base)):
+        # a run whose return was not finite: it meets nothing and is never ranked
+        return {
+            "expert": expert,
+            "medium": medium,
+            "base_medium": base,
+            "meets": False,
+            "term": math.nan,
+        }
     # medium / PEBL SAC's medium reads as a ratio only for a positive PEBL SAC score; at or
     # below 0 the term is 1 where the variant scores at least as well, 0 where it does not
     ratio = medium / base if base > 0 else (1.0 if medium >= base else 0.0)
@@ -96,7 +109,7 @@ def _development(scores: dict, label: str) -> dict | None:
         "medium": medium,
         "base_medium": base,
         "meets": expert >= EXPERT_GOAL and medium - base >= -TOLERANCE * abs(base),
-        "term": min(expert / EXPERT_GOAL, ratio),  # NaN for a NaN score: never chosen
+        "term": min(expert / EXPERT_GOAL, ratio),
     }
 
 
@@ -105,7 +118,8 @@ def select_weight(rows: Sequence[dict]) -> dict:
 
     ``status`` is ``pending`` (w = 0.4 or PEBL SAC's medium has not run there),
     ``alternatives needed`` (w = 0.4 missed a target; w = 0.1 and 1.0 have not both run),
-    or ``chosen``. ``label`` is the run label the tables judge: the chosen one, else the
+    ``unranked`` (every weight, or PEBL SAC's medium run, has a non-finite score there), or
+    ``chosen``. ``label`` is the run label the tables judge: the chosen one, else the
     default's. ``candidates``: each known weight's development numbers (None: not run)."""
     scores, weights = _scores(rows), _weights(rows)
     candidates: list[dict[str, Any]] = [
@@ -126,9 +140,9 @@ def select_weight(rows: Sequence[dict]) -> dict:
         return {"status": "chosen", "meets": True, "ranked": False, **out}
     if any(c["dev"] is None for c in candidates):
         return {"status": "alternatives needed", **out}
-    ranked = [c for c in candidates if c["dev"]["term"] == c["dev"]["term"]]  # drop NaN
-    if not ranked:
-        return {"status": "chosen", "meets": False, "ranked": False, **out}
+    ranked = [c for c in candidates if math.isfinite(c["dev"]["term"])]
+    if not ranked:  # every weight has a non-finite score there: the rule cannot rank them
+        return {"status": "unranked", **out}
     best = max(ranked, key=lambda c: (c["dev"]["term"], -c["weight"]))  # ties: smaller w
     return {
         "status": "chosen",
@@ -261,12 +275,16 @@ def _status(sel: dict) -> str:
             "--kinds medium,expert --algos pebl_sac_bc --seeds 0 --set bc_weight=W --tag wW`). "
             "The tables below judge w = 0.4 until then."
         )
+    if sel["status"] == "unranked":
+        return (
+            "Not chosen: no weight has finite development scores (a run's return, or PEBL "
+            "SAC's, was not finite), so the rule cannot rank them. The tables below judge "
+            f"w = {DEFAULT_WEIGHT:g}."
+        )
     how = (
         "the highest min(expert / 95, medium / PEBL SAC's medium) of the three"
         if sel["ranked"]
         else "it met both targets"
-        if sel["meets"]
-        else "no weight has a finite score"
     )
     verdict = "" if sel["meets"] else " It does not meet both targets there either."
     return f"Chosen: {w}: {how}.{verdict} The tables below judge it."
