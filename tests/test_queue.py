@@ -59,3 +59,12 @@ def test_a_closed_stdout_ends_quietly(tmp_path):
     proc.stdout.close()
     err = proc.stderr.read()
     assert proc.wait() == 141 and "Traceback" not in err
+
+
+def test_a_job_killed_by_a_signal_is_logged_with_the_signal():
+    from pebl.experiments.queue import exit_text
+
+    assert exit_text(1) == "exit 1"
+    assert "killed by SIGKILL" in exit_text(-9) and "out-of-memory" in exit_text(137)
+    assert exit_text(-15) == "exit -15, killed by SIGTERM"  # bash -c execs a lone command
+    assert exit_text(200) == "exit 200"  # no signal 72

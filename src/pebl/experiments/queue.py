@@ -115,6 +115,22 @@ def job_env() -> dict[str, str]:
     return env
 
 
+def exit_text(code: int) -> str:
+    """A job's exit status for the log: ``exit 1``, or the signal that killed it (a negative
+    code from ``subprocess``, or bash's 128 + N), with who sends a SIGKILL unasked."""
+    import signal
+
+    number = -code if code < 0 else code - 128 if code > 128 else 0
+    try:
+        name = signal.Signals(number).name if number else ""
+    except ValueError:
+        name = ""
+    if not name:
+        return f"exit {code}"
+    why = " (the kernel's out-of-memory killer, or kill -9: dmesg tells which)"
+    return f"exit {code}, killed by {name}{why if name == 'SIGKILL' else ''}"
+
+
 def run_queue(path: Path, state: Path, do_commit: bool, once: bool = False) -> int:
     """Run jobs until none is left that this worker can take; returns the number of failures."""
     failures = 0
@@ -141,7 +157,8 @@ def run_queue(path: Path, state: Path, do_commit: bool, once: bool = False) -> i
                     failures += 1
                     failed.add(job.key)
                     print(
-                        f"[queue] line {job.line} FAILED (exit {code}) after {minutes:.1f} min",
+                        f"[queue] line {job.line} FAILED ({exit_text(code)}) after "
+                        f"{minutes:.1f} min",
                         flush=True,
                     )
             break  # re-read the file and start from the top
