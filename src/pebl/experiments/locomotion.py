@@ -377,11 +377,12 @@ OPTIONAL_PESSIMISM = ("action_gap",)
 def _pessimism(results: Path, datasets: dict[tuple[str, str], str | None] | None = None) -> None:
     """``pessimism.png`` (where PEBL SAC or its variant ran): its training metrics per data set
     and algorithm, mean over seeds. Top: C_pi and sigma at the actor's actions over sigma at
-    the data's; bottom: the ensemble mean at the actor's actions minus at the data's, and its
-    lower bound minus the data's mean. What the expert-data failure is read from (thesis
-    §7.3): a policy that leaves the data where the spread does not grow shows sigma ratio ~1
-    and a rising value gap. ``datasets``: (task, kind) -> the data set's name the runs used,
-    whose record gives the data's return to go."""
+    the data's; middle: the ensemble mean at the actor's actions minus at the data's, and its
+    lower bound minus the data's mean; bottom: the ensemble mean at the data's actions beside
+    the data's own mean discounted return to go (where its record has it). What the
+    expert-data failure is read from (thesis §7.3): a policy that leaves the data where the
+    spread does not grow shows sigma ratio ~1 and a rising value gap. ``datasets``: (task,
+    kind) -> the name of the data set the runs used, whose record gives its return to go."""
     import csv
     import re
 
@@ -425,7 +426,8 @@ def _pessimism(results: Path, datasets: dict[tuple[str, str], str | None] | None
     if not panels:
         return
     names = sorted(panels)
-    fig, axes = plt.subplots(2, len(names), figsize=(4.6 * len(names), 6.4), squeeze=False)
+    returns_to_go = data_returns_to_go(cell_of, results, datasets or {})
+    fig, axes = plt.subplots(3, len(names), figsize=(4.6 * len(names), 9.2), squeeze=False)
     for j, name in enumerate(names):
         runs = panels[name]
         n = min(len(r["step"]) for r in runs)
@@ -451,11 +453,23 @@ def _pessimism(results: Path, datasets: dict[tuple[str, str], str | None] | None
             label="(μ − C_π σ)(s, π) − μ(s, a_data)",
         )
         bottom.axhline(0.0, color="grey", lw=0.6, ls=":")
-        bottom.set(xlabel="gradient steps")
         bottom.legend(fontsize=7)
-    write_pessimism_table(panels, results, data_returns_to_go(cell_of, results, datasets or {}))
+        value = axes[2, j]
+        value.plot(steps, mean("q_data_mean"), color="C4", label="μ(s, a_data)")
+        if name in returns_to_go:
+            value.axhline(
+                returns_to_go[name],
+                color="black",
+                lw=0.8,
+                ls="--",
+                label="the data's mean discounted return to go",
+            )
+        value.set(xlabel="gradient steps")
+        value.legend(fontsize=7)
+    write_pessimism_table(panels, results, returns_to_go)
     axes[0, 0].set_ylabel("pessimism")
     axes[1, 0].set_ylabel("value gap")
+    axes[2, 0].set_ylabel("value at the data's actions")
     fig.suptitle("PEBL SAC during training: its pessimism at the actor's actions", fontsize=10)
     fig.tight_layout()
     with atomic_path(results / "pessimism.png") as tmp:
