@@ -125,8 +125,10 @@ def test_pessimism_panels_keep_pebl_sac_and_its_variant_apart(tmp_path):
     used = {("hopper", "expert"): "hopper-expert_seed0_n9", ("hopper", "medium"): "other"}
     _pessimism(results, used)
     table = (results / "pessimism.md").read_text()
-    assert "| hopper-expert PEBL SAC | 1 | 90 | 2 | 1.5 | +2 | +1 | — | 10 | 7.25 |" in table
+    assert "| hopper-expert PEBL SAC | 1 | 90 | 2 | 1 | 1.5 | +2 | +1 | — | 10 | 7.25 |" in table
     assert "| hopper-expert PEBL SAC+BC | 1 | 90 | 0.5 |" in table
     # hopper-medium's record is of another file than the runs': its return to go is not known
-    assert "| hopper-medium PEBL SAC+BC | 1 | 90 | 0.5 | 1.5 | +2 | +1 | 0.02 | 10 | — |" in table
+    assert (
+        "| hopper-medium PEBL SAC+BC | 1 | 90 | 0.5 | 1 | 1.5 | +2 | +1 | 0.02 | 10 | — |" in table
+    )
     assert "| hopper-expert SAC " not in table  # SAC has no ensemble

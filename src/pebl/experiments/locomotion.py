@@ -517,10 +517,11 @@ def write_pessimism_table(
         "PEBL SAC's pessimism at the end of training: mean over the last tenth of the logged "
         "steps and over seeds (the curves: `pessimism.png`).",
         "",
-        "| data set, algorithm | seeds | steps | C_π | σ(π) / σ(data) | μ(s, π) − μ(s, a_data) "
+        "| data set, algorithm | seeds | steps | C_π | σ(s, a_data) | σ(π) / σ(data) "
+        "| μ(s, π) − μ(s, a_data) "
         "| (μ − C_π σ)(s, π) − μ(s, a_data) | (π(s) − a_data)² | μ(s, a_data) | the data's "
         "return to go |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for name in sorted(panels):
         runs = panels[name]
@@ -535,7 +536,8 @@ def write_pessimism_table(
         g = (returns_to_go or {}).get(name)
         lines.append(
             f"| {name} | {len(runs)} | {int(runs[0]['step'][n - 1])} | {last('c_pi'):.3g} | "
-            f"{ratio:.3g} | {last('q_policy_mean') - last('q_data_mean'):+.3g} | "
+            f"{last('sigma_data'):.3g} | {ratio:.3g} | "
+            f"{last('q_policy_mean') - last('q_data_mean'):+.3g} | "
             f"{last('lower_policy_mean') - last('q_data_mean'):+.3g} | {gap} | "
             f"{last('q_data_mean'):.4g} | {'—' if g is None else f'{g:.4g}'} |"
         )
