@@ -45,3 +45,27 @@ def test_rows_pair_the_same_file_and_steps(tmp_path):
     assert row.endswith("| -2.0 |")
     lagrange = next(line for line in text.splitlines() if "cql-lagrange" in line)
     assert "| — | — |" in lagrange  # no Lagrangian-weight run on this file
+
+
+def test_lagrangian_runs_of_two_thresholds_are_two_rows_not_two_seeds(tmp_path):
+    data = "data/maze2d/maze2d-umaze-v1_seed0_n1000000.hdf5"
+    public = {"env": "maze2d:umaze", "dataset": data, "gradient_steps": 30000, "episodes": 100}
+    write(
+        tmp_path / "public_baselines/maze2d-umaze_cql_d3rlpy_seed0.json",
+        {**public, "algo": "cql", "seed": 0, "normalized_score": -6.8},
+    )
+    for name, gap, score in (("a", 5.0, 10.7), ("b", 50.0, -14.6)):
+        write(
+            tmp_path / f"maze2d/cql_lagrange/umaze_{name}_seed0.json",
+            {
+                "dataset": {"path": data},
+                "gradient_steps": 30000,
+                "seed": 0,
+                "normalized_score": score,
+                "config": {"target_action_gap": gap},
+            },
+        )
+    rows = [line for line in load_script().table(tmp_path).splitlines() if "cql-lagrange" in line]
+    assert len(rows) == 2
+    assert "τ = 5)" in rows[0] and "10.7 (10.7; seeds 0)" in rows[0]
+    assert "τ = 50)" in rows[1] and "-14.6 (-14.6; seeds 0)" in rows[1]

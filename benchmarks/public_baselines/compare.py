@@ -83,15 +83,28 @@ def table(root: Path) -> str:
     for (dataset, algo), runs in sorted(groups.items()):
         first = runs[0]
         for name in PEBL_NAMES.get(algo, (algo,)):
-            ours = pebl_runs(root, first, name)
-            over = [r["overestimation"]["mean"] for r in ours if r.get("overestimation")]
-            over_text = f"{sum(over) / len(over):+.1f}" if over else "—"
-            label = algo if name == PEBL_NAMES.get(algo, (algo,))[0] else f"{algo} ({name})"
-            lines.append(
-                f"| {Path(dataset).name} | {label} | {first['gradient_steps']} | "
-                f"{first['episodes']} | {scores(runs)} | {scores(ours)} | {over_text} |"
-            )
+            for setting, ours in settings(name, pebl_runs(root, first, name)):
+                first_name = name == PEBL_NAMES.get(algo, (algo,))[0]
+                label = algo if first_name else f"{algo} ({name}{setting})"
+                over = [r["overestimation"]["mean"] for r in ours if r.get("overestimation")]
+                over_text = f"{sum(over) / len(over):+.1f}" if over else "—"
+                lines.append(
+                    f"| {Path(dataset).name} | {label} | {first['gradient_steps']} | "
+                    f"{first['episodes']} | {scores(runs)} | {scores(ours)} | {over_text} |"
+                )
     return "\n".join(lines) + "\n"
+
+
+def settings(name: str, runs: list[dict]) -> list[tuple[str, list[dict]]]:
+    """pebl's runs of one counterpart, one group a setting that differs between them: the
+    Lagrangian CQL's threshold τ (``target_action_gap``), so that runs of two thresholds are
+    never averaged as seeds. One empty group where there are none."""
+    if name != "cql-lagrange" or not runs:
+        return [("", runs)]
+    by_gap: dict[float, list[dict]] = {}
+    for r in runs:
+        by_gap.setdefault(float(r["config"]["target_action_gap"]), []).append(r)
+    return [(f", τ = {gap:g}", group) for gap, group in sorted(by_gap.items())]
 
 
 def main() -> None:
