@@ -60,3 +60,36 @@ def test_an_algorithm_without_an_ensemble_is_a_clear_error():
 
     with pytest.raises(PeblError, match="ddqn: has no value ensemble"):
         ensemble_stats(NoEnsemble(), data_with_actions([0, 1]), n_actions=2)
+
+
+def test_continuous_stats_probe_uniform_actions_in_the_box():
+    """std(s, a) = |a|_1 summed over dimensions: data actions at 0 have none, a uniform action
+    in [-1, 1]^2 has E|a_1| + E|a_2| = 1; the policy acts at (0.5, 0.5)."""
+
+    class Continuous:
+        name = "stub"
+
+        def value(self, obs, action):
+            s = action.abs().sum(-1)
+            return ValueEstimate(mean=-s, std=s, lower=-2 * s)
+
+        def act(self, obs, deterministic=True):
+            return torch.full((obs.shape[0], 2), 0.5)
+
+    n = 20_000
+    data = Transitions(
+        observations=torch.zeros(n, 3),
+        actions=torch.zeros(n, 2),
+        rewards=torch.zeros(n),
+        terminals=torch.zeros(n, dtype=torch.bool),
+        timeouts=torch.zeros(n, dtype=torch.bool),
+        next_observations=torch.zeros(n, 3),
+    )
+    stats = ensemble_stats(Continuous(), data, states=n, chunk=4096)
+    assert stats["sigma_data_actions"] == 0.0 and stats["sigma_policy_actions"] == 1.0
+    assert stats["sigma_random_actions"] == pytest.approx(1.0, abs=0.02)
+    assert stats["mean_random_actions"] == pytest.approx(-1.0, abs=0.02)
+    assert stats["policy_data_distance"] == pytest.approx(0.5)
+    again = ensemble_stats(Continuous(), data, states=n, chunk=4096)
+    assert again == stats  # seeded
+    assert "sigma_other_actions" not in stats

@@ -270,8 +270,17 @@ def test_evaluate_and_ensemble_stats_still_read_policy_files(tiny_dataset_file, 
         str(tiny_dataset_file),
         "--states",
         "64",
+        "--out",
+        str(tmp_path / "stats" / "e.json"),
     )
     assert ok.returncode == 0 and "sigma_data_actions" in json.loads(ok.stdout)
+    record = json.loads((tmp_path / "stats" / "e.json").read_text())  # the same numbers, and
+    assert record.items() >= json.loads(ok.stdout).items()  # where they come from
+    assert " ensemble-stats " in record["command"] and record["versions"]["torch"]
+    bad = run_cli(
+        "ensemble-stats", str(run / "policy.pt"), "--dataset", "x", "--out", str(tmp_path)
+    )
+    assert bad.returncode == 2 and "is a directory" in bad.stderr  # before any work
     desc = json.loads(torch.load(run / "policy.pt", weights_only=True)["policy_json"])
     assert desc["obs_dtype"] == "bool" and desc["ood"]["quantile"] == 0.99
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import time
 from pathlib import Path
 
 from pebl.arguments import fraction, speed_arguments
@@ -279,6 +280,12 @@ def ensemble_stats_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--seed", type=_seed, default=0, help="seed of the transitions drawn")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:N)")
+    p.add_argument(
+        "--out",
+        default=None,
+        help="also write the numbers as a result file (JSON: with the command, policy file, "
+        "versions, machine and wall time)",
+    )
 
 
 def ensemble_stats_main(args: argparse.Namespace) -> int:
@@ -288,22 +295,34 @@ def ensemble_stats_main(args: argparse.Namespace) -> int:
     from pebl.train import load_policy
     from pebl.validate import check_data_env
 
+    if args.out is not None:
+        check_output_path(args.out)
+    start = time.monotonic()
     algo, identity = load_policy(args.policy, args.device)
     data = load_dataset(args.dataset)
     check_data_env(data, identity["env"], identity["algo"])
     data = data.to(args.device)
     _, n_actions = env_spaces(identity["env"])
     stats = ensemble_stats(algo, data, n_actions, args.states, args.seed)
-    print(
-        json.dumps(
-            {
-                "algo": identity["algo"],
-                "env": identity["env"],
-                "dataset": str(args.dataset),
-                **stats,
-            }
+    record = {"algo": identity["algo"], "env": identity["env"], "dataset": str(args.dataset)}
+    record.update(stats)
+    print(json.dumps(record))
+    if args.out is not None:
+        from pebl.io import write_json
+        from pebl.provenance import command_line, machine_info, package_versions
+
+        write_json(
+            args.out,
+            record
+            | {
+                "policy": str(args.policy),
+                "seed": args.seed,
+                "command": command_line(),
+                "versions": package_versions(),
+                "machine": machine_info(args.device),
+                "wall_time_s": time.monotonic() - start,
+            },
         )
-    )
     return 0
 
 

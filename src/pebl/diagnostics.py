@@ -36,7 +36,11 @@ def ensemble_stats(
     Keys: ``sigma_data_actions`` / ``mean_data_actions`` (at the data's action),
     ``sigma_policy_actions`` / ``mean_policy_actions`` (at the agent's greedy action), and for
     discrete actions ``sigma_other_actions`` / ``mean_other_actions`` (every action but the
-    data's, averaged) and ``policy_matches_data`` (fraction of states where they agree).
+    data's, averaged) and ``policy_matches_data`` (fraction of states where they agree); for
+    continuous actions ``sigma_random_actions`` / ``mean_random_actions`` (at an action drawn
+    uniformly from [-1, 1]^d a state, seeded: the box pebl's continuous policies act in, far
+    from the data's actions on narrow data) and ``policy_data_distance`` (the mean squared
+    distance between the agent's and the data's action).
     """
     probe = algo.value(data.observations[:1], data.actions[:1])
     if probe is None or probe.std is None:
@@ -70,6 +74,12 @@ def ensemble_stats(
                 add("sigma_other_actions", est.std)
                 add("mean_other_actions", est.mean)
             add("policy_matches_data", (policy == action).float())
+        if not discrete:
+            uniform = torch.rand(action.shape, generator=g, dtype=torch.float32) * 2 - 1
+            at_random = algo.value(obs, uniform.to(action.dtype))
+            add("sigma_random_actions", at_random.std)
+            add("mean_random_actions", at_random.mean)
+            add("policy_data_distance", ((policy - action) ** 2).sum(-1))
     out: dict[str, float | int] = {"states": len(index)}
     out.update({key: _mean(torch.cat(values)) for key, values in sums.items()})
     return out
