@@ -152,6 +152,30 @@ def test_the_time_estimate_uses_this_cpus_runs_and_names_the_algorithms_never_ru
     hours = (0.4 * 9000 + runner.FALLBACK_SECONDS_PER_STEP * 1000) / 3600
     assert f"2 runs, 0 done, 2 to run: about {hours:.1f} hours" in line
     assert "bcq not run yet" in line and "ddqn not run" not in line
+    # a named variant of a measured algorithm (the same update class) takes its rate
+    plan = [
+        (tmp_path / "c.json", "pebl_ddqn_support", 1000),
+        (tmp_path / "d.json", "cql_discrete", 1000),
+    ]
+    (runs / "p.json").write_text(
+        json.dumps(
+            {
+                "algo": "pebl_ddqn",
+                "gradient_steps": 100,
+                "wall_time_s": 200.0,
+                "machine": {"cpu": "slow cpu"},
+            }
+        )
+    )
+    line = runner.describe_plan("minatar", plan)
+    hours = (2.0 * 1000 + runner.FALLBACK_SECONDS_PER_STEP * 1000) / 3600
+    assert (
+        f"about {hours:.1f} hours" in line
+        and "pebl_ddqn_support not run yet: pebl_ddqn's rate" in line
+    )
+    assert (
+        f"cql_discrete not run yet: {runner.FALLBACK_SECONDS_PER_STEP} s a step" in line
+    )  # DDQN's subclass: not DDQN's rate
 
 
 def test_length_table_pairs_the_same_learner_on_the_same_data(tmp_path):

@@ -111,21 +111,38 @@ def seconds_per_step(name: str, cpu: str | None = None) -> dict[str, float]:
     return {algo: statistics.median(here.get(algo) or t) for algo, t in anywhere.items()}
 
 
+def stand_in(algo: str, measured: Iterable[str]) -> str | None:
+    """A measured algorithm of the same class as ``algo`` (a named variant such as
+    ``pebl_sac_bc`` of ``pebl_sac``: the same update, another setting), whose rate stands in
+    for it; None where none has run. A base class's rate is not used: PEBL SAC extends SAC at
+    ~15x its cost."""
+    from pebl.algos import REGISTRY
+
+    if algo not in REGISTRY:
+        return None
+    cls = REGISTRY[algo][0]
+    return next((o for o in REGISTRY if o in set(measured) and REGISTRY[o][0] is cls), None)
+
+
 def describe_plan(name: str, runs: list[tuple[Path, str, int]]) -> str:
     """One line: how many runs, how many are done, and the estimated time of the rest (from
-    this CPU's runs where an algorithm has some; an algorithm never run is named, with the
-    rate assumed for it)."""
+    this CPU's runs where an algorithm has some; an algorithm never run takes the rate of a
+    measured one of its class (:func:`stand_in`), else a fixed guess, and is named with it)."""
     from pebl.provenance import cpu_model
 
     rates = seconds_per_step(name, cpu_model())
     left = [(algo, steps) for path, algo, steps in runs if not path.exists()]
-    hours = sum(rates.get(algo, FALLBACK_SECONDS_PER_STEP) * steps for algo, steps in left) / 3600
-    unmeasured = sorted({algo for algo, _ in left if algo not in rates})
-    guess = (
-        f"; {', '.join(unmeasured)} not run yet: {FALLBACK_SECONDS_PER_STEP} s a step assumed"
-        if unmeasured
-        else ""
-    )
+    assumed, guessed = [], {}
+    for algo in sorted({algo for algo, _ in left if algo not in rates}):
+        other = stand_in(algo, rates)
+        if other is None:
+            guessed[algo] = FALLBACK_SECONDS_PER_STEP
+            assumed.append(f"{algo} not run yet: {FALLBACK_SECONDS_PER_STEP} s a step assumed")
+        else:
+            guessed[algo] = rates[other]
+            assumed.append(f"{algo} not run yet: {other}'s rate assumed")
+    hours = sum({**rates, **guessed}[algo] * steps for algo, steps in left) / 3600
+    guess = f"; {'; '.join(assumed)}" if assumed else ""
     return (
         f"{len(runs)} runs, {len(runs) - len(left)} done, {len(left)} to run: about "
         f"{hours:.1f} hours one after another on this machine (estimate from the wall "
