@@ -89,7 +89,7 @@ def test_continuous_stats_probe_uniform_actions_in_the_box():
     assert stats["sigma_data_actions"] == 0.0 and stats["sigma_policy_actions"] == 1.0
     assert stats["sigma_random_actions"] == pytest.approx(1.0, abs=0.02)
     assert stats["mean_random_actions"] == pytest.approx(-1.0, abs=0.02)
-    assert stats["policy_data_distance"] == pytest.approx(0.5)
+    assert stats["policy_data_distance"] == pytest.approx(0.25)  # per dimension
     again = ensemble_stats(Continuous(), data, states=n, chunk=4096)
     assert again == stats  # seeded
     assert "sigma_other_actions" not in stats

@@ -110,7 +110,11 @@ def test_pessimism_panels_keep_pebl_sac_and_its_variant_apart(tmp_path):
     metrics = results / "metrics"
     metrics.mkdir(parents=True)
     (tmp_path / "datasets").mkdir()
-    record = {"return_to_go_mean": 7.25, "file": "data/locomotion/hopper-expert_seed0_n9.hdf5"}
+    record = {
+        "return_to_go_mean": 7.25,
+        "return_to_go_gamma": 0.99,
+        "file": "data/locomotion/hopper-expert_seed0_n9.hdf5",
+    }
     (tmp_path / "datasets" / "hopper-expert.json").write_text(json.dumps(record))
     (tmp_path / "datasets" / "hopper-medium.json").write_text(json.dumps(record))
     header = "step,c_pi,sigma_data,sigma_policy,q_data_mean,q_policy_mean,lower_policy_mean\n"
@@ -122,12 +126,15 @@ def test_pessimism_panels_keep_pebl_sac_and_its_variant_apart(tmp_path):
     (metrics / "hopper-medium_pebl_sac_bc_seed0.csv").write_text(
         header.replace("\n", ",action_gap\n") + rows
     )
-    used = {("hopper", "expert"): "hopper-expert_seed0_n9", ("hopper", "medium"): "other"}
+    used = {
+        ("hopper", "expert"): ("hopper-expert_seed0_n9", 0.99),
+        ("hopper", "medium"): ("hopper-expert_seed0_n9", 0.995),  # another discount
+    }
     _pessimism(results, used)
     table = (results / "pessimism.md").read_text()
     assert "| hopper-expert PEBL SAC | 1 | 90 | 2 | 1 | 1.5 | +2 | +1 | — | 10 | 7.25 |" in table
     assert "| hopper-expert PEBL SAC+BC | 1 | 90 | 0.5 |" in table
-    # hopper-medium's record is of another file than the runs': its return to go is not known
+    # hopper-medium's runs used another discount than the record's: not comparable
     assert (
         "| hopper-medium PEBL SAC+BC | 1 | 90 | 0.5 | 1 | 1.5 | +2 | +1 | 0.02 | 10 | — |" in table
     )

@@ -7,9 +7,10 @@ data set and algorithm there, pebl's result files of the same algorithm on the s
 step count: ``results/maze2d/small/runs/<maze>_<algo>_seed*.json``,
 ``results/locomotion/small/runs/<task>-<kind>_<algo>_seed*.json`` and, for CQL, the
 Lagrangian-weight runs ``results/maze2d/cql_lagrange/*.json``. One row per (data set,
-algorithm): mean normalised score over the seeds present (each seed's in brackets), the steps
-and episodes, and pebl's over-estimation at s0 where it has one. A pebl run at another step count
-or on another file is left out, and the row says which seeds it has.
+algorithm), and for the Lagrangian CQL one per threshold τ (``target_action_gap``): mean
+normalised score over the seeds present (each seed's in brackets), the steps and episodes,
+and pebl's over-estimation at s0 where it has one. A pebl run at another step count or on
+another file is left out, and the row says which seeds it has.
 """
 
 from __future__ import annotations

@@ -39,8 +39,9 @@ def ensemble_stats(
     data's, averaged) and ``policy_matches_data`` (fraction of states where they agree); for
     continuous actions ``sigma_random_actions`` / ``mean_random_actions`` (at an action drawn
     uniformly from [-1, 1]^d a state, seeded: the box pebl's continuous policies act in, far
-    from the data's actions on narrow data) and ``policy_data_distance`` (the mean squared
-    distance between the agent's and the data's action).
+    from the data's actions on narrow data) and ``policy_data_distance`` (the squared
+    difference between the agent's and the data's action, averaged over the action's
+    dimensions and the states: PEBL SAC's training metric ``action_gap``).
     """
     probe = algo.value(data.observations[:1], data.actions[:1])
     if probe is None or probe.std is None:
@@ -70,16 +71,19 @@ def ensemble_stats(
         if discrete and n_actions:  # n_actions is set for discrete actions (checked above)
             for a in range(n_actions):
                 other = action != a
-                est = algo.value(obs[other], torch.full((int(other.sum()),), a, dtype=action.dtype))
+                n_other = int(other.sum())
+                est = algo.value(
+                    obs[other], torch.full((n_other,), a, dtype=action.dtype, device=action.device)
+                )
                 add("sigma_other_actions", est.std)
                 add("mean_other_actions", est.mean)
             add("policy_matches_data", (policy == action).float())
         if not discrete:
             uniform = torch.rand(action.shape, generator=g, dtype=torch.float32) * 2 - 1
-            at_random = algo.value(obs, uniform.to(action.dtype))
+            at_random = algo.value(obs, uniform.to(action.device, action.dtype))
             add("sigma_random_actions", at_random.std)
             add("mean_random_actions", at_random.mean)
-            add("policy_data_distance", ((policy - action) ** 2).sum(-1))
+            add("policy_data_distance", ((policy - action) ** 2).mean(-1))
     out: dict[str, float | int] = {"states": len(index)}
     out.update({key: _mean(torch.cat(values)) for key, values in sums.items()})
     return out

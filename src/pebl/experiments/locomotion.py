@@ -256,7 +256,10 @@ def aggregate(results: Path) -> dict:
     with atomic_path(results / "summary.md") as tmp:
         tmp.write_text(summary_table(summary))
     _curves(rows, results)
-    _pessimism(results, {task_and_kind(r): r["dataset"].get("name") for r in rows})
+    _pessimism(
+        results,
+        {task_and_kind(r): (r["dataset"].get("name"), r["config"].get("gamma")) for r in rows},
+    )
     judged = write_criteria(rows, results)
     return {"cells": len(summary), "runs": len(rows), "criteria": judged}
 
@@ -374,7 +377,9 @@ def _curves(rows: list[dict], results: Path) -> None:
 OPTIONAL_PESSIMISM = ("action_gap",)
 
 
-def _pessimism(results: Path, datasets: dict[tuple[str, str], str | None] | None = None) -> None:
+def _pessimism(
+    results: Path, datasets: dict[tuple[str, str], tuple[Any, Any]] | None = None
+) -> None:
     """``pessimism.png`` (where PEBL SAC or its variant ran): its training metrics per data set
     and algorithm, mean over seeds. Top: C_pi and sigma at the actor's actions over sigma at
     the data's; middle: the ensemble mean at the actor's actions minus at the data's, and its
@@ -382,7 +387,8 @@ def _pessimism(results: Path, datasets: dict[tuple[str, str], str | None] | None
     the data's own mean discounted return to go (where its record has it). What the
     expert-data failure is read from (thesis §7.3): a policy that leaves the data where the
     spread does not grow shows sigma ratio ~1 and a rising value gap. ``datasets``: (task,
-    kind) -> the name of the data set the runs used, whose record gives its return to go."""
+    kind) -> (the name of the data set the runs used, their discount), whose record gives its
+    return to go."""
     import csv
     import re
 
@@ -478,12 +484,13 @@ def _pessimism(results: Path, datasets: dict[tuple[str, str], str | None] | None
 
 
 def data_returns_to_go(
-    cell_of: dict[str, str], results: Path, datasets: dict[tuple[str, str], str | None]
+    cell_of: dict[str, str], results: Path, datasets: dict[tuple[str, str], tuple[Any, Any]]
 ) -> dict[str, float]:
     """Panel name -> its data set's mean discounted return to go (``return_to_go_mean`` of
     the data-set record ``<results>/../datasets/<task>-<kind>.json``), where recorded for the
-    file the runs trained on (``datasets``: (task, kind) -> that file's name): a record of
-    another size (the ``tiny`` profile's 2 000 rows) is not that data set's."""
+    file the runs trained on at the record's discount (``datasets``: (task, kind) -> that
+    file's name and the runs' gamma): a record of another size (the ``tiny`` profile's 2 000
+    rows) is not that data set's, and a return to go at another discount is not comparable."""
     out = {}
     for name, cell in cell_of.items():
         task, _, kind = cell.partition("-")
@@ -491,9 +498,10 @@ def data_returns_to_go(
         try:
             r = json.loads(record.read_text())
             value, file = r.get("return_to_go_mean"), Path(str(r.get("file"))).stem
+            gamma = r.get("return_to_go_gamma")
         except (OSError, ValueError, AttributeError):
             continue
-        if isinstance(value, int | float) and file == datasets.get((task, kind)):
+        if isinstance(value, int | float) and (file, gamma) == datasets.get((task, kind)):
             out[name] = float(value)
     return out
 
