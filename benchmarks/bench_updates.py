@@ -45,10 +45,13 @@ OPTIONS = {
 
 BATCH = 256
 # The algorithms whose updates run their network maths through ``Algorithm.fast`` (all speed
-# options apply); the others (DDQN, discrete BCQ, BC) ignore the options: float32 rows only.
+# options apply); the others (BC, Gaussian BC) ignore the options: float32 rows only.
 ACCELERATED = (
     "pebl_ddqn",
     "pebl_ddqn_support",
+    "ddqn",
+    "cql_discrete",
+    "bcq",
     "pebl_sac",
     "pebl_sac_bc",
     "sac",
@@ -217,6 +220,7 @@ def main() -> None:
         ("pebl_ddqn", "breakout", {"heads": 10, "prior_torso": "frozen"}),
         ("pebl_ddqn_support", "breakout", {"heads": 10}),
         ("ddqn", "breakout", {}),
+        ("cql_discrete", "breakout", {}),
         ("bcq", "breakout", {}),
         ("bc", "breakout", {}),
         ("pebl_sac", "maze2d", {"heads": 15}),

@@ -52,6 +52,9 @@ CASES = [
     ("sac", "maze2d", 0),
     ("cql", "maze2d", 0),
     ("bcq_vae", "maze2d", 0),
+    ("ddqn", "breakout", 0),
+    ("cql_discrete", "breakout", 0),
+    ("bcq", "breakout", 0),
 ]
 
 

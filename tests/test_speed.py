@@ -119,6 +119,33 @@ def test_compiled_baseline_update_matches_eager(name):
     assert abs(float(m_fast["critic_loss"]) - float(m_ref["critic_loss"])) < 1e-4
 
 
+@pytest.mark.parametrize("name", ["ddqn", "cql_discrete", "bcq"])
+def test_compiled_discrete_baseline_update_matches_eager(name):
+    """DDQN, discrete CQL and discrete BCQ run their forward maths through one compiled
+    function (``forward_terms``): the same updates to reassociation."""
+    from pebl.data import Batch
+
+    _, cfg_cls, _ = algos.lookup(name)
+    torch.manual_seed(0)
+    ref = algos.build(name, (4, 10, 10), 6, cfg_cls(hidden=(16,), target_update_every=2))
+    fast = copy.deepcopy(ref)
+    fast.set_speed(SpeedOptions(compile=True))
+    g = torch.Generator().manual_seed(1)
+    batch = Batch(
+        obs=torch.rand(32, 4, 10, 10, generator=g) > 0.8,
+        action=torch.randint(6, (32,), generator=g),
+        next_obs=torch.rand(32, 4, 10, 10, generator=g) > 0.8,
+        reward=torch.rand(32, generator=g),
+        terminal=(torch.rand(32, generator=g) > 0.9).float(),
+        mask=None,
+    )
+    for _ in range(3):  # across a target copy
+        m_ref, m_fast = ref.update(batch), fast.update(batch)
+    assert fast._fast  # the update went through the compiled wrapper
+    assert relative_difference(last_gradients(fast), last_gradients(ref)) < 1e-4
+    assert abs(float(m_fast["loss"]) - float(m_ref["loss"])) < 1e-4 * abs(float(m_ref["loss"]))
+
+
 def test_fast_wrappers_are_cached_per_function_not_per_name():
     ref, fast = _pair(SpeedOptions(precision="bf16"))
     # two modules' forwards share a name but are different functions of different objects

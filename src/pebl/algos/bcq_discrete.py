@@ -83,19 +83,32 @@ class DiscreteBCQ(Algorithm):
             "updates": self.updates,
         }
 
+    def forward_terms(
+        self, obs: Tensor, next_obs: Tensor, action: Tensor, reward: Tensor, terminal: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """The update's forward maths: the imitation logits at s ``[B, A]``, the data action's
+        value ``[B]`` and the target y ``[B]`` (no gradient), in one function for
+        ``--compile`` (``Algorithm.fast``)."""
+        y = self.target(next_obs, reward, terminal)
+        q_all, logits = self.net(obs)
+        return logits, q_all.gather(1, action.unsqueeze(1)).squeeze(1), y
+
+    @torch.no_grad()
+    def target(self, next_obs: Tensor, reward: Tensor, terminal: Tensor) -> Tensor:
+        q_next, logits_next = self.net(next_obs)
+        next_action = filtered_argmax(q_next, logits_next, self.config.threshold)
+        q_target, _ = self.net_target(next_obs)
+        next_q = q_target.gather(1, next_action.unsqueeze(1)).squeeze(1)
+        return reward + self.config.gamma * (1.0 - terminal) * next_q
+
     def td_target(self, batch: Batch) -> Tensor:
-        with torch.no_grad():
-            q_next, logits_next = self.net(batch.next_obs)
-            next_action = filtered_argmax(q_next, logits_next, self.config.threshold)
-            q_target, _ = self.net_target(batch.next_obs)
-            next_q = q_target.gather(1, next_action.unsqueeze(1)).squeeze(1)
-            return batch.reward + self.config.gamma * (1.0 - batch.terminal) * next_q
+        return self.target(batch.next_obs, batch.reward, batch.terminal)
 
     def update(self, batch: Batch) -> dict[str, Tensor]:
         cfg = self.config
-        y = self.td_target(batch)
-        q_all, logits = self.net(batch.obs)
-        q = q_all.gather(1, batch.action.unsqueeze(1)).squeeze(1)
+        logits, q, y = self.fast(self.forward_terms)(
+            batch.obs, batch.next_obs, batch.action, batch.reward, batch.terminal
+        )
         q_loss = huber(q, y).mean()
         imitation_loss = F.cross_entropy(logits, batch.action)
         loss = q_loss + imitation_loss + cfg.logit_regulariser * logits.pow(2).mean()

@@ -70,20 +70,33 @@ class DDQN(Algorithm):
             "updates": self.updates,
         }
 
+    def forward_terms(
+        self, obs: Tensor, next_obs: Tensor, action: Tensor, reward: Tensor, terminal: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """The update's forward maths: every action's value at s ``[B, A]``, the data
+        action's ``[B]`` and the target y ``[B]`` (no gradient). One function, so that
+        ``--compile`` compiles it whole (``Algorithm.fast``)."""
+        y = self.target(next_obs, reward, terminal)
+        q_all = self.q(obs)
+        return q_all, q_all.gather(1, action.unsqueeze(1)).squeeze(1), y
+
+    @torch.no_grad()
+    def target(self, next_obs: Tensor, reward: Tensor, terminal: Tensor) -> Tensor:
+        next_action = self.q(next_obs).argmax(-1, keepdim=True)
+        next_q = self.q_target(next_obs).gather(1, next_action).squeeze(1)
+        return reward + self.config.gamma * (1.0 - terminal) * next_q
+
     def td_target(self, batch: Batch) -> Tensor:
-        with torch.no_grad():
-            next_action = self.q(batch.next_obs).argmax(-1, keepdim=True)
-            next_q = self.q_target(batch.next_obs).gather(1, next_action).squeeze(1)
-            return batch.reward + self.config.gamma * (1.0 - batch.terminal) * next_q
+        return self.target(batch.next_obs, batch.reward, batch.terminal)
 
     def extra_loss(self, q_all: Tensor, batch: Batch) -> tuple[Tensor | None, dict[str, Tensor]]:
         """A term added to the TD loss (None: none) and its metrics; discrete CQL's regulariser."""
         return None, {}
 
     def update(self, batch: Batch) -> dict[str, Tensor]:
-        y = self.td_target(batch)
-        q_all = self.q(batch.obs)
-        q = q_all.gather(1, batch.action.unsqueeze(1)).squeeze(1)
+        q_all, q, y = self.fast(self.forward_terms)(
+            batch.obs, batch.next_obs, batch.action, batch.reward, batch.terminal
+        )
         td_loss = huber(q, y).mean()
         extra, extra_metrics = self.extra_loss(q_all, batch)
         loss = td_loss if extra is None else td_loss + extra
