@@ -141,7 +141,8 @@ def chunked_table(compute: Callable[[slice], Tensor], rows: int, chunk: int) -> 
     (:func:`keep_freed_memory`), each kept chunk is carved from a hole a freed activation left,
     which then no longer fits the next chunk's activation, so the heap grows by about an
     activation a chunk. PEBL SAC's prior table over 1M transitions (16 MB activations a
-    512-row chunk) grew a process to 23 GB that way; written in place it peaks at its size.
+    512-row chunk) grew a process to 23 GB that way (100 000 rows: 3.4 GB peak concatenated,
+    0.41 GB written in place).
     The values are those of the chunks, bit for bit."""
     table: Tensor | None = None
     for start in range(0, rows, chunk):

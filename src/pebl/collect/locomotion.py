@@ -140,8 +140,9 @@ def discounted_returns_to_go(rewards: np.ndarray, ends: np.ndarray, gamma: float
     G_{t+1}`` (float64), the data in file order, episodes ending at ``ends`` (terminal or
     timeout flags; a final episode without one ends with the data). At a timeout the episode
     was cut, so there ``G`` is a lower bound of the return the policy would have gone on to.
-    The recursion itself, row by row (~0.5 s over 1M rows): exact for episodes of any length,
-    where a cumulative sum rescaled by gamma^-t loses its digits past ~1 000 steps."""
+    The recursion itself, row by row (0.7 s over hopper-medium's 1M rows here; once per data
+    set): exact for episodes of any length, where a cumulative sum rescaled by gamma^-t loses
+    its digits past ~1 000 steps."""
     returns, acc = [], 0.0
     flags = np.asarray(ends, dtype=bool).tolist()
     for r, end in zip(

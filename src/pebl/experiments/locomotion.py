@@ -140,8 +140,10 @@ def _label_order(label: str) -> tuple[int, str]:
     return (known.index(algo) if algo in known else len(known), tag)
 
 
-def thesis_score(algo: str, task: str, kind: str) -> float | None:
-    scores = THESIS.get(algo, {}).get(kind)
+def thesis_score(label: str, task: str, kind: str) -> float | None:
+    """Thesis Table 7.2's score of a run label; None where it has none (an ablation's
+    ``<algo>-<tag>`` label, a variant, a missing cell)."""
+    scores = THESIS.get(label, {}).get(kind)
     return None if scores is None else scores[TASKS.index(task)]
 
 
@@ -249,7 +251,7 @@ def aggregate(results: Path) -> dict:
                 "normalized_score_ci95": [score[1], score[2]],
                 "overestimation_mean": sum(over) / len(over) if over else None,
                 "speed_options": sorted({speed_label(r) for r in runs}),
-                "thesis": None if "-" in label else thesis_score(label, task, kind),
+                "thesis": thesis_score(label, task, kind),
             }
         )
     write_json(results / "summary.json", summary)
@@ -288,7 +290,7 @@ def summary_table(summary: list[dict]) -> str:
             row = []
             for algo in algos:
                 e = by.get((kind, task, algo))
-                thesis = None if "-" in algo else thesis_score(algo, task, kind)
+                thesis = thesis_score(algo, task, kind)
                 tag = "" if thesis is None else f" ({thesis:.1f})"
                 if e is None:
                     row.append("—" + tag)

@@ -114,14 +114,15 @@ def seconds_per_step(name: str, cpu: str | None = None) -> dict[str, float]:
 def stand_in(algo: str, measured: Iterable[str]) -> str | None:
     """A measured algorithm of the same class as ``algo`` (a named variant such as
     ``pebl_sac_bc`` of ``pebl_sac``: the same update, another setting), whose rate stands in
-    for it; None where none has run. A base class's rate is not used: PEBL SAC extends SAC at
-    ~15x its cost."""
+    for it; None where none has run. A base class's rate is not used: PEBL SAC extends SAC
+    and its float32 update is ~13x SAC's (maze2d, `results/speed/bench_updates_2026-12-13_1716`:
+    10.1 against 135.5 updates/s)."""
     from pebl.algos import REGISTRY
 
     if algo not in REGISTRY:
         return None
-    cls = REGISTRY[algo][0]
-    return next((o for o in REGISTRY if o in set(measured) and REGISTRY[o][0] is cls), None)
+    cls, measured = REGISTRY[algo][0], set(measured)
+    return next((o for o in REGISTRY if o in measured and REGISTRY[o][0] is cls), None)
 
 
 def describe_plan(name: str, runs: list[tuple[Path, str, int]]) -> str:
