@@ -3,7 +3,10 @@
 import json
 import shutil
 
+import torch
+
 from pebl.cli import main
+from pebl.experiments.grid import PlannedRun
 
 
 def test_tiny_grid_runs_resumes_and_aggregates(tmp_path, tiny_expert_file):
@@ -147,15 +150,33 @@ def test_the_time_estimate_uses_this_cpus_runs_and_names_the_algorithms_never_ru
     assert runner.seconds_per_step("minatar", "slow cpu") == {"ddqn": 0.4}
     assert runner.seconds_per_step("minatar", "another cpu") == {"ddqn": 0.25}  # every run's
     monkeypatch.setattr("pebl.provenance.cpu_model", lambda: "slow cpu")
-    plan = [(tmp_path / "a.json", "ddqn", 9000), (tmp_path / "b.json", "bcq", 1000)]
+    plan = [
+        PlannedRun(tmp_path / "a.json", "ddqn", 9000),
+        PlannedRun(tmp_path / "b.json", "bcq", 1000),
+    ]
     line = runner.describe_plan("minatar", plan)
     hours = (0.4 * 9000 + runner.FALLBACK_SECONDS_PER_STEP * 1000) / 3600
     assert f"2 runs, 0 done, 2 to run: about {hours:.1f} hours" in line
     assert "bcq not run yet" in line and "ddqn not run" not in line
+    # a started run counts the steps after its checkpoint's; an unreadable one counts none
+    (tmp_path / "ra").mkdir()
+    torch.save({"step": 6000}, tmp_path / "ra" / "checkpoint.pt")
+    (tmp_path / "rb").mkdir()
+    (tmp_path / "rb" / "checkpoint.pt").write_text("not a checkpoint")
+    plan = [
+        PlannedRun(tmp_path / "a.json", "ddqn", 9000, tmp_path / "ra"),
+        PlannedRun(tmp_path / "b.json", "ddqn", 1000, tmp_path / "rb"),
+    ]
+    line = runner.describe_plan("minatar", plan)
+    hours = 0.4 * (3000 + 1000) / 3600
+    assert (
+        f"2 runs, 0 done, 2 to run (1 started, 67% of its steps done): about {hours:.1f} hours"
+        in line
+    )
     # a named variant of a measured algorithm (the same update class) takes its rate
     plan = [
-        (tmp_path / "c.json", "pebl_ddqn_support", 1000),
-        (tmp_path / "d.json", "cql_discrete", 1000),
+        PlannedRun(tmp_path / "c.json", "pebl_ddqn_support", 1000),
+        PlannedRun(tmp_path / "d.json", "cql_discrete", 1000),
     ]
     (runs / "p.json").write_text(
         json.dumps(

@@ -174,6 +174,20 @@ _CHECKPOINT_KEYS = (
 )
 
 
+def checkpoint_step(run_dir: str | Path) -> int:
+    """The step of the checkpoint in ``run_dir`` (0 without one, or with one that cannot be
+    read): how far a rerun would resume from, for a grid's time estimate. Reads the file
+    memory-mapped, without checking the run's identity (the run itself does that)."""
+    path = Path(run_dir) / "checkpoint.pt"
+    if not path.is_file():
+        return 0
+    try:
+        step = torch.load(path, map_location="cpu", weights_only=True, mmap=True).get("step")
+    except Exception:  # an estimate only: an unreadable checkpoint counts as no progress
+        return 0
+    return step if isinstance(step, int) and not isinstance(step, bool) and step > 0 else 0
+
+
 class RunDir:
     """One run's directory (module docstring); its other methods run inside :meth:`locked`.
 

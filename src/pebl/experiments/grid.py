@@ -39,7 +39,7 @@ import json
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, ClassVar, Generic, Protocol, TypeVar
+from typing import TYPE_CHECKING, Any, ClassVar, Generic, NamedTuple, Protocol, TypeVar
 
 from pebl.errors import PeblError
 from pebl.speed import resolve_precision
@@ -174,9 +174,19 @@ def grid_train_config(
     )
 
 
-def planned_from(specs: list[RunSpec]) -> list[tuple[Path, str, int]]:
-    """(result file, algorithm, gradient steps) of each run spec, in running order."""
-    return [(s.result, s.algo, s.train_config.steps) for s in specs]
+class PlannedRun(NamedTuple):
+    """One run of a grid's plan: where its result goes, its algorithm and gradient steps, and
+    its run directory (where a started run's checkpoint is; None: not known)."""
+
+    result: Path
+    algo: str
+    steps: int
+    run_dir: Path | None = None
+
+
+def planned_from(specs: list[RunSpec]) -> list[PlannedRun]:
+    """The plan of each run spec, in running order."""
+    return [PlannedRun(s.result, s.algo, s.train_config.steps, s.run_dir) for s in specs]
 
 
 def execute_specs(specs: list[RunSpec], args: argparse.Namespace, episodes: int) -> int:
@@ -388,8 +398,8 @@ class Grid(Generic[CellT, ProfileT]):
                 check_config(with_overrides(lookup(spec.algo)[1](), spec.overrides), spec.algo)
         return specs
 
-    def planned(self, args: argparse.Namespace, profile: ProfileT) -> list[tuple[Path, str, int]]:
-        """Every run of the grid as (result file, algorithm, gradient steps), in running order."""
+    def planned(self, args: argparse.Namespace, profile: ProfileT) -> list[PlannedRun]:
+        """Every run of the grid, in running order."""
         return planned_from(self.specs(args, profile))
 
     def run(self, args: argparse.Namespace, profile: ProfileT) -> int:

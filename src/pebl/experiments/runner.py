@@ -17,14 +17,14 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
 from pebl.arguments import speed_arguments
 from pebl.errors import PeblError
 from pebl.experiments.backends import add_backend_arguments, check_backend_arguments
-from pebl.experiments.grid import Grid, check_grid_arguments
+from pebl.experiments.grid import Grid, PlannedRun, check_grid_arguments
 
 EXPERIMENTS = {
     "minatar": "pebl.experiments.minatar",
@@ -125,16 +125,20 @@ def stand_in(algo: str, measured: Iterable[str]) -> str | None:
     return next((o for o in REGISTRY if o in measured and REGISTRY[o][0] is cls), None)
 
 
-def describe_plan(name: str, runs: list[tuple[Path, str, int]]) -> str:
+def describe_plan(name: str, runs: Sequence[PlannedRun]) -> str:
     """One line: how many runs, how many are done, and the estimated time of the rest (from
     this CPU's runs where an algorithm has some; an algorithm never run takes the rate of a
-    measured one of its class (:func:`stand_in`), else a fixed guess, and is named with it)."""
+    measured one of its class (:func:`stand_in`), else a fixed guess, and is named with it).
+    A started run counts only the steps after its checkpoint's."""
     from pebl.provenance import cpu_model
+    from pebl.rundir import checkpoint_step
 
     rates = seconds_per_step(name, cpu_model())
-    left = [(algo, steps) for path, algo, steps in runs if not path.exists()]
+    left = [run for run in runs if not run.result.exists()]
+    started = {run: checkpoint_step(run.run_dir) for run in left if run.run_dir is not None}
+    started = {run: min(step, run.steps) for run, step in started.items() if step > 0}
     assumed, guessed = [], {}
-    for algo in sorted({algo for algo, _ in left if algo not in rates}):
+    for algo in sorted({run.algo for run in left if run.algo not in rates}):
         other = stand_in(algo, rates)
         if other is None:
             guessed[algo] = FALLBACK_SECONDS_PER_STEP
@@ -142,10 +146,16 @@ def describe_plan(name: str, runs: list[tuple[Path, str, int]]) -> str:
         else:
             guessed[algo] = rates[other]
             assumed.append(f"{algo} not run yet: {other}'s rate assumed")
-    hours = sum({**rates, **guessed}[algo] * steps for algo, steps in left) / 3600
+    rate = {**rates, **guessed}
+    hours = sum(rate[run.algo] * (run.steps - started.get(run, 0)) for run in left) / 3600
+    resumed = ""
+    if started:
+        share = sum(started.values()) / sum(run.steps for run in started)
+        whose = "its" if len(started) == 1 else "their"
+        resumed = f" ({len(started)} started, {share:.0%} of {whose} steps done)"
     guess = f"; {'; '.join(assumed)}" if assumed else ""
     return (
-        f"{len(runs)} runs, {len(runs) - len(left)} done, {len(left)} to run: about "
+        f"{len(runs)} runs, {len(runs) - len(left)} done, {len(left)} to run{resumed}: about "
         f"{hours:.1f} hours one after another on this machine (estimate from the wall "
         f"times in results/{name}/{guess})"
     )
