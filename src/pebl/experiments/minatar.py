@@ -60,9 +60,11 @@ PROFILES = {
     # transitions PEBL DDQN reads its target network's values at s' from a table rebuilt at
     # each target update (``cache_target``: the same function, 1.12x compiled, 1.27x eager here).
     "thesis": Profile(75_000, (0, 1, 2), THESIS_EPSILONS, 250, overrides=CACHE_TARGET),
-    # The thesis's 75k gradient steps on 5 epsilons and 2 seeds, 100 episodes: about a day of
-    # this 2-core machine, see results/minatar/README.md.
-    "thesis-steps": Profile(75_000, (0, 1), (0.0, 0.2, 0.5, 0.8, 1.0), 100, overrides=CACHE_TARGET),
+    # The thesis's 75k gradient steps and 250 episodes on 5 epsilons and 2 seeds: days of this
+    # 2-core machine, see results/minatar/README.md. (Runs finished before 2026-12-18 had 100
+    # episodes; the grid re-evaluates one over 250 where its policy.pt is at hand.) 250
+    # episodes of a trained policy take ~1 minute of one core here, against hours of training.
+    "thesis-steps": Profile(75_000, (0, 1), (0.0, 0.2, 0.5, 0.8, 1.0), 250, overrides=CACHE_TARGET),
     # A reduced grid a 2-core machine runs in about a day: see results/minatar/README.md.
     "small": Profile(15_000, (0, 1), (0.0, 0.2, 0.5, 0.8, 1.0), 100),
     # For tests and smoke runs only.
@@ -194,9 +196,9 @@ def aggregate(results: Path) -> dict:
     write_json(results / "summary.json", summary)
 
     lines = [
-        "| game | algo | ε | seeds | steps | update | return (95% CI) | over-est. mean | "
-        "over-est. lower bound |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| game | algo | ε | seeds | steps | episodes | update | return (95% CI) | "
+        "over-est. mean | over-est. lower bound |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
 
     def fmt(e: dict, key: str) -> str:
@@ -205,7 +207,8 @@ def aggregate(results: Path) -> dict:
     for e in summary:
         lines.append(
             f"| {e['game']} | {e['algo']} | {e['epsilon']:g} | {len(e['seeds'])} | "
-            f"{'/'.join(map(str, e['gradient_steps']))} | {', '.join(e['speed_options'])} | "
+            f"{'/'.join(map(str, e['gradient_steps']))} | {'/'.join(map(str, e['episodes']))} | "
+            f"{', '.join(e['speed_options'])} | "
             f"{e['return_mean']:.2f} "
             f"[{e['return_mean_ci95'][0]:.2f}, {e['return_mean_ci95'][1]:.2f}] | "
             f"{fmt(e, 'overestimation_mean')} | {fmt(e, 'overestimation_lower')} |"
