@@ -173,6 +173,22 @@ def test_the_time_estimate_uses_this_cpus_runs_and_names_the_algorithms_never_ru
         f"2 runs, 0 done, 2 to run (1 started, 67% of its steps done): about {hours:.1f} hours"
         in line
     )
+    # finished over fewer episodes: re-evaluated where its policy is here (no training time),
+    # else kept as it is (done)
+    done = {"gradient_steps": 1000, "episodes": 100}
+    for stem in ("e", "f"):
+        (tmp_path / f"{stem}.json").write_text(json.dumps(done))
+    (tmp_path / "re").mkdir()
+    (tmp_path / "re" / "policy.pt").write_bytes(b"")
+    plan = [
+        PlannedRun(tmp_path / "e.json", "ddqn", 1000, tmp_path / "re", 250),
+        PlannedRun(tmp_path / "f.json", "ddqn", 1000, tmp_path / "nothing", 250),
+        PlannedRun(tmp_path / "g.json", "ddqn", 1000, tmp_path / "nothing", 250),
+    ]
+    line = runner.describe_plan("minatar", plan)
+    hours = 0.4 * 1000 / 3600
+    expected = "3 runs, 1 done, 1 to re-evaluate over more episodes, 1 to run: about "
+    assert f"{expected}{hours:.1f} hours" in line
     # a named variant of a measured algorithm (the same update class) takes its rate
     plan = [
         PlannedRun(tmp_path / "c.json", "pebl_ddqn_support", 1000),

@@ -331,6 +331,11 @@ def test_grid_refuses_to_mix_scales(tmp_path):
     path.write_text(json.dumps({"gradient_steps": 200, "episodes": 3, "profile": "tiny"}))
     assert reuse_result(path, 200, 3)
     assert not reuse_result(path, 200, 5)  # trained again, training re-evaluates it
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    assert reuse_result(path, 200, 5, run_dir)  # no policy to re-evaluate: kept as it is
+    (run_dir / "policy.pt").write_bytes(b"")
+    assert not reuse_result(path, 200, 5, run_dir)  # its policy is here: re-evaluated
     with pytest.raises(PeblError, match="another scale"):
         reuse_result(path, 15_000, 100)
     assert not reuse_result(tmp_path / "missing.json", 1, 1)

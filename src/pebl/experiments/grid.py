@@ -68,10 +68,13 @@ def schedule(every: int, log_every: int, steps: int) -> int:
     return max(log_every, min(every, steps) // log_every * log_every)
 
 
-def reuse_result(path: Path, steps: int, episodes: int) -> bool:
+def reuse_result(path: Path, steps: int, episodes: int, run_dir: Path | None = None) -> bool:
     """True if ``path`` holds a finished run at this scale. A run with another final-evaluation
-    episode count is not reused (training returns it re-evaluated, see ``pebl.train``); a run
-    with another step count is an error (it would silently mix into the aggregate)."""
+    episode count is not reused where its saved policy (``run_dir/policy.pt``) is at hand
+    (training returns it re-evaluated, see ``pebl.train``); without it (a run made on another
+    machine, its result file committed alone) the stored result is kept as it is, since the
+    only other way to more episodes is training it again. A run with another step count is an
+    error (it would silently mix into the aggregate)."""
     if not path.exists():
         return False
     stored = json.loads(path.read_text())
@@ -81,7 +84,9 @@ def reuse_result(path: Path, steps: int, episodes: int) -> bool:
             f"{stored.get('episodes')} episodes; profile {stored.get('profile')}); use another "
             "--results directory"
         )
-    return stored.get("episodes") == episodes
+    if stored.get("episodes") == episodes:
+        return True
+    return run_dir is not None and not (run_dir / "policy.pt").is_file()
 
 
 def keep_metrics(metrics_csv: Path, results: Path, name: str) -> None:
@@ -182,11 +187,24 @@ class PlannedRun(NamedTuple):
     algo: str
     steps: int
     run_dir: Path | None = None
+    episodes: int | None = None  # final-evaluation episodes (None: any count is finished)
+
+    def finished(self) -> bool | None:
+        """True: finished at this scale (skipped); False: finished with another episode
+        count and its policy at hand (re-evaluated, not trained); None: to train."""
+        if not self.result.exists():
+            return None
+        if self.episodes is None:
+            return True
+        return reuse_result(self.result, self.steps, self.episodes, self.run_dir)
 
 
 def planned_from(specs: list[RunSpec]) -> list[PlannedRun]:
     """The plan of each run spec, in running order."""
-    return [PlannedRun(s.result, s.algo, s.train_config.steps, s.run_dir) for s in specs]
+    return [
+        PlannedRun(s.result, s.algo, s.train_config.steps, s.run_dir, s.train_config.eval_episodes)
+        for s in specs
+    ]
 
 
 def execute_specs(specs: list[RunSpec], args: argparse.Namespace, episodes: int) -> int:
@@ -195,7 +213,7 @@ def execute_specs(specs: list[RunSpec], args: argparse.Namespace, episodes: int)
     from pebl.experiments.backends import execute_grid
 
     return execute_grid(
-        specs, args, lambda s: reuse_result(s.result, s.train_config.steps, episodes)
+        specs, args, lambda s: reuse_result(s.result, s.train_config.steps, episodes, s.run_dir)
     )
 
 

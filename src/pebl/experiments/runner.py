@@ -129,12 +129,16 @@ def describe_plan(name: str, runs: Sequence[PlannedRun]) -> str:
     """One line: how many runs, how many are done, and the estimated time of the rest (from
     this CPU's runs where an algorithm has some; an algorithm never run takes the rate of a
     measured one of its class (:func:`stand_in`), else a fixed guess, and is named with it).
-    A started run counts only the steps after its checkpoint's."""
+    A started run counts only the steps after its checkpoint's; a finished one with fewer
+    final-evaluation episodes than asked, whose policy is at hand, is only re-evaluated
+    (:func:`pebl.experiments.grid.reuse_result`) and counts no training time."""
     from pebl.provenance import cpu_model
     from pebl.rundir import checkpoint_step
 
     rates = seconds_per_step(name, cpu_model())
-    left = [run for run in runs if not run.result.exists()]
+    state = [run.finished() for run in runs]
+    left = [run for run, done in zip(runs, state, strict=True) if done is None]
+    again = sum(done is False for done in state)  # re-evaluated only: minutes, not counted
     started = {run: checkpoint_step(run.run_dir) for run in left if run.run_dir is not None}
     started = {run: min(step, run.steps) for run, step in started.items() if step > 0}
     assumed, guessed = [], {}
@@ -154,8 +158,10 @@ def describe_plan(name: str, runs: Sequence[PlannedRun]) -> str:
         whose = "its" if len(started) == 1 else "their"
         resumed = f" ({len(started)} started, {share:.0%} of {whose} steps done)"
     guess = f"; {'; '.join(assumed)}" if assumed else ""
+    evaluate = f", {again} to re-evaluate over more episodes" if again else ""
     return (
-        f"{len(runs)} runs, {len(runs) - len(left)} done, {len(left)} to run{resumed}: about "
+        f"{len(runs)} runs, {len(runs) - len(left) - again} done{evaluate}, "
+        f"{len(left)} to run{resumed}: about "
         f"{hours:.1f} hours one after another on this machine (estimate from the wall "
         f"times in results/{name}/{guess})"
     )
