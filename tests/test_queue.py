@@ -68,3 +68,26 @@ def test_a_job_killed_by_a_signal_is_logged_with_the_signal():
     assert "killed by SIGKILL" in exit_text(-9) and "out-of-memory" in exit_text(137)
     assert exit_text(-15) == "exit -15, killed by SIGTERM"  # bash -c execs a lone command
     assert exit_text(200) == "exit 200"  # no signal 72
+
+
+def test_a_running_training_job_shows_its_checkpoints_step(tmp_path, monkeypatch):
+    import torch
+
+    from pebl.experiments.runner import command_progress
+
+    run = tmp_path / "run"
+    run.mkdir()
+    torch.save({"step": 40}, run / "checkpoint.pt")
+    command = f"pebl train --algo bc --dataset d.hdf5 --run-dir {run} --steps 100 --seed 0"
+    assert command_progress(command) == (40, 100)
+    assert command_progress(command.replace(str(run), str(tmp_path / "new"))) == (0, 100)
+    monkeypatch.chdir(tmp_path)  # a grid: the steps of its unfinished runs, none started
+    grid = "pebl experiment minatar --profile tiny --games breakout --algos bc,ddqn"
+    assert command_progress(grid) == (0, 400)
+    assert command_progress("echo hello") is None
+    assert command_progress("pebl train --no-such-option") is None  # does not parse
+    q = tmp_path / "q.txt"
+    q.write_text(f"{tmp_path}/r.json :: {command}\n")
+    state = tmp_path / "state"
+    with try_lock(state / f"{parse_queue(q)[0].key}.lock"):
+        assert f"running  line 1: {tmp_path}/r.json (step 40 of 100)" in queue_status(q, state)

@@ -191,9 +191,19 @@ def is_held(lock: Path, held: set[tuple[int, int, int]]) -> bool:
     return (os.major(st.st_dev), os.minor(st.st_dev), st.st_ino) in held
 
 
+def progress(job: Job) -> str:
+    """``" (step 38000 of 75000)"`` for a running job that trains pebl runs (from their
+    checkpoints), else ``""``."""
+    from pebl.experiments.runner import command_progress
+
+    steps = command_progress(job.command)
+    return "" if steps is None else f" (step {steps[0]} of {steps[1]})"
+
+
 def queue_status(path: Path, state: Path, waiting_shown: int = 5) -> str:
     """What a queue stands at, without running anything: the counts of done, running (a live
-    worker holds its lock) and waiting jobs, the running jobs, and the next waiting ones."""
+    worker holds its lock) and waiting jobs, the running jobs (with their steps trained, where
+    the command trains pebl runs), and the next waiting ones."""
     done, running, waiting = [], [], []
     held = held_locks()
     for job in parse_queue(path):
@@ -205,7 +215,7 @@ def queue_status(path: Path, state: Path, waiting_shown: int = 5) -> str:
         else:
             waiting.append(job)
     lines = [f"{path}: {len(done)} done, {len(running)} running, {len(waiting)} waiting"]
-    lines += [f"  running  line {j.line}: {j.outputs[0]}" for j in running]
+    lines += [f"  running  line {j.line}: {j.outputs[0]}{progress(j)}" for j in running]
     lines += [f"  next     line {j.line}: {j.outputs[0]}" for j in waiting[:waiting_shown]]
     if len(waiting) > waiting_shown:
         lines.append(f"  ... and {len(waiting) - waiting_shown} more")

@@ -167,6 +167,34 @@ def describe_plan(name: str, runs: Sequence[PlannedRun]) -> str:
     )
 
 
+def command_progress(command: str) -> tuple[int, int] | None:
+    """(steps trained, steps in all) of the unfinished runs a ``pebl experiment`` or ``pebl
+    train`` command line would train, from their checkpoints (``pebl queue --status``); None
+    for another command or one that does not parse."""
+    import shlex
+
+    from pebl.cli import build_parser
+    from pebl.rundir import checkpoint_step
+
+    try:
+        words = shlex.split(command)
+        argv = words[1:] if words and Path(words[0]).name == "pebl" else []
+        if not argv or argv[0] not in ("experiment", "train"):
+            return None
+        args = build_parser(argv).parse_args(argv)
+        if args.command == "train":
+            return min(checkpoint_step(args.run_dir), args.steps), args.steps
+        chosen = grid(args.name)
+        if args.profile is None:
+            return None
+        args.results = str(results_dir(args.name, args.profile, args.results))
+        runs = [r for r in chosen.planned(args, chosen.profiles[args.profile]) if not r.finished()]
+    except (SystemExit, PeblError, ValueError, OSError):
+        return None
+    done = sum(min(checkpoint_step(r.run_dir), r.steps) for r in runs if r.run_dir is not None)
+    return done, sum(r.steps for r in runs)
+
+
 def experiment_main(args: argparse.Namespace) -> int:
     chosen = grid(args.name)
     check_grid_arguments(args)
