@@ -35,7 +35,7 @@ def test_help_on_every_command(capsys):
 
 
 @pytest.mark.slow
-def test_unknown_command_algorithm_and_option(tiny_dataset_file, tmp_path):
+def test_unknown_command_algorithm_and_option(tiny_dataset_file, vector_dataset_files, tmp_path):
     line = one_line_error(run_cli("frobnicate"))
     assert "train" in line
     line = one_line_error(
@@ -78,6 +78,34 @@ def test_unknown_command_algorithm_and_option(tiny_dataset_file, tmp_path):
         )
     )
     assert "gamma" in line
+    # an algorithm for the other kind of actions, with and without an environment
+    line = one_line_error(
+        run_cli(
+            "train",
+            "--algo",
+            "pebl_sac",
+            "--dataset",
+            str(tiny_dataset_file),
+            "--run-dir",
+            str(tmp_path / "r"),
+        )
+    )
+    assert "pebl_sac is for continuous actions but the data set's are discrete" in line
+    line = one_line_error(
+        run_cli(
+            "train",
+            "--algo",
+            "ddqn",
+            "--dataset",
+            str(vector_dataset_files["continuous"]),
+            "--env",
+            "none",
+            "--run-dir",
+            str(tmp_path / "r"),
+        )
+    )
+    assert "ddqn is for discrete actions but the data set's are continuous" in line
+    assert not (tmp_path / "r").exists()
     line = one_line_error(
         run_cli(
             "make-data",

@@ -211,7 +211,8 @@ def _policy_dir(tmp_path, task="hopper", steps=(1000, 2000)):
 
 
 def test_sampled_data_set_follows_d4rls_recipe(tmp_path):
-    from pebl.collect.locomotion import generate_locomotion, load_actor
+    from pebl.collect.locomotion import generate_locomotion
+    from pebl.collect.sac_online import load_actor
     from pebl.envs.scores import normalized_score
 
     run = _policy_dir(tmp_path)
@@ -308,7 +309,7 @@ def test_the_expert_is_the_best_late_candidate_re_evaluated(tmp_path, monkeypatc
     of the expert's return; without any candidate the choice is a one-line error."""
     from dataclasses import replace
 
-    from pebl.collect.locomotion import load_actor
+    from pebl.collect.sac_online import load_actor
 
     monkeypatch.setattr(sac_online, "CANDIDATES_FROM", 0.5)
     monkeypatch.setattr(sac_online, "SELECT_EPISODES", 3)

@@ -289,6 +289,7 @@ def ensemble_stats_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def ensemble_stats_main(args: argparse.Namespace) -> int:
+    from pebl.algos import check_kind
     from pebl.data.loaders import load_dataset
     from pebl.diagnostics import ensemble_stats
     from pebl.envs import env_spaces
@@ -300,7 +301,8 @@ def ensemble_stats_main(args: argparse.Namespace) -> int:
     start = time.monotonic()
     algo, identity = load_policy(args.policy, args.device)
     data = load_dataset(args.dataset)
-    check_data_env(data, identity["env"], identity["algo"])
+    check_kind(identity["algo"], data)
+    check_data_env(data, identity["env"])
     data = data.to(args.device)
     _, n_actions = env_spaces(identity["env"])
     stats = ensemble_stats(algo, data, n_actions, args.states, args.seed)

@@ -181,10 +181,11 @@ def _check_inputs(
     observation shape and action count."""
     check_train_config(cfg)
     check_config(algo_config, algo_name)
+    algos.check_kind(algo_name, data)
     if env_id is None:
-        obs_shape, n_actions = check_no_env_data(data, algo_name)
+        obs_shape, n_actions = check_no_env_data(data)
     else:
-        obs_shape, n_actions = check_data_env(data, env_id, algo_name, _eval_seed_range(cfg))
+        obs_shape, n_actions = check_data_env(data, env_id, _eval_seed_range(cfg))
     check_fits(
         training_bytes(algo_config, obs_shape, n_actions, len(data), data.is_discrete),
         f"training {algo_name} with these settings",

@@ -351,14 +351,13 @@ def check_env_seeds(env_id: str, low: int, high: int) -> None:
 
 
 def check_data_env(
-    data: Any, env_id: str, algo_name: str | None = None, seeds: tuple[int, int] | None = None
+    data: Any, env_id: str, seeds: tuple[int, int] | None = None
 ) -> tuple[tuple[int, ...], int]:
-    """Refuse a data set that does not fit environment ``env_id`` (and algorithm
-    ``algo_name``, when given): observation shape, observations (and next observations)
-    inside the env's observation space, discrete actions inside its action set, continuous
-    ones of its dimension and inside its bounds. ``seeds``: the lowest and highest reset seed
-    evaluation will use, which the env must accept. Returns the env's observation shape and
-    action size (``pebl.envs.env_spaces``)."""
+    """Refuse a data set that does not fit environment ``env_id``: observation shape,
+    observations (and next observations) inside the env's observation space, discrete
+    actions inside its action set, continuous ones of its dimension and inside its bounds.
+    ``seeds``: the lowest and highest reset seed evaluation will use, which the env must
+    accept. Returns the env's observation shape and action size (``pebl.envs.env_spaces``)."""
     import gymnasium as gym
 
     obs_space, act_space = _env_spaces(env_id, seeds)
@@ -370,8 +369,6 @@ def check_data_env(
             f"data set observations have shape {tuple(data.obs_shape)}, env "
             f"{env_id} has {obs_shape}"
         )
-    if algo_name is not None:
-        check_kind(algo_name, data)
     if data.is_discrete != discrete_env:
         have = "discrete" if data.is_discrete else "continuous"
         raise PeblError(f"data set actions are {have}; env {env_id}'s are not")
@@ -393,14 +390,12 @@ def check_data_env(
     return obs_shape, n_actions
 
 
-def check_no_env_data(data: Any, algo_name: str | None = None) -> tuple[tuple[int, ...], int]:
+def check_no_env_data(data: Any) -> tuple[tuple[int, ...], int]:
     """Refuse a data set that a run without an environment cannot use (continuous actions
-    outside [-1, 1], the range of pebl's squashed actors and of its policy files; the wrong
-    action kind for ``algo_name``); returns its observation shape and action size: discrete,
-    ``attrs["n_actions"]`` when given (the data set's validation checked that it covers the
-    actions) or the largest action + 1; continuous, the action dimension."""
-    if algo_name is not None:
-        check_kind(algo_name, data)
+    outside [-1, 1], the range of pebl's squashed actors and of its policy files); returns its
+    observation shape and action size: discrete, ``attrs["n_actions"]`` when given (the data
+    set's validation checked that it covers the actions) or the largest action + 1;
+    continuous, the action dimension."""
     if not data.is_discrete:
         found = _first_outside(data.actions, np.array(-1.0), np.array(1.0), False)
         if found is not None:
@@ -412,16 +407,6 @@ def check_no_env_data(data: Any, algo_name: str | None = None) -> tuple[tuple[in
     stated = data.attrs.get("n_actions")
     needed = int(data.actions.max()) + 1 if len(data) else 1
     return tuple(data.obs_shape), needed if stated is None else int(stated)
-
-
-def check_kind(algo_name: str, data: Any) -> None:
-    """Refuse an algorithm for the other kind of actions than the data set's."""
-    from pebl import algos
-
-    _, _, kind = algos.lookup(algo_name)
-    if (kind == "discrete") != data.is_discrete:
-        have = "discrete" if data.is_discrete else "continuous"
-        raise PeblError(f"{algo_name} is for {kind} actions but the data set's are {have}")
 
 
 # --------------------------------------------------------------------------- files
@@ -488,7 +473,6 @@ __all__ = [
     "check_data_env",
     "check_env_seeds",
     "check_no_env_data",
-    "check_kind",
     "check_output_path",
     "json_object",
     "check_state",

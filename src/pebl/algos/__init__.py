@@ -22,6 +22,7 @@ from pebl.algos.pebl_ddqn import (
 )
 from pebl.algos.pebl_sac import PeblSAC, PeblSACBCConfig, PeblSACConfig
 from pebl.algos.sac import SAC, SACConfig
+from pebl.data import Transitions
 from pebl.errors import PeblError
 
 if TYPE_CHECKING:
@@ -68,6 +69,14 @@ def lookup(name: str) -> tuple[AlgorithmClass, type[DataclassInstance], str]:
     return REGISTRY[name]
 
 
+def check_kind(name: str, data: Transitions) -> None:
+    """Refuse algorithm ``name`` for the other kind of actions than the data set's."""
+    _, _, kind = lookup(name)
+    if (kind == "discrete") != data.is_discrete:
+        have = "discrete" if data.is_discrete else "continuous"
+        raise PeblError(f"{name} is for {kind} actions but the data set's are {have}")
+
+
 def build(
     name: str, obs_shape: tuple[int, ...], n_actions: int, config: Any, device: str = "cpu"
 ) -> Algorithm:
@@ -75,4 +84,4 @@ def build(
     return cls(tuple(obs_shape), n_actions, config, device=device)
 
 
-__all__ = ["Algorithm", "ValueEstimate", "REGISTRY", "lookup", "build"]
+__all__ = ["Algorithm", "ValueEstimate", "REGISTRY", "lookup", "check_kind", "build"]

@@ -21,7 +21,6 @@ SHA-256), the seed, the Gymnasium env id and the versions.
 from __future__ import annotations
 
 import hashlib
-import json
 import time
 from pathlib import Path
 from typing import Any, cast
@@ -30,10 +29,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from pebl.collect.sac_online import ReplayBuffer, load_actor, replay_trajectory
 from pebl.data import Transitions
 from pebl.envs.locomotion import TASKS, gym_id, locomotion_dims, make_locomotion
 from pebl.errors import PeblError
-from pebl.io import load_torch
 from pebl.nets.policies import SquashedGaussianActor
 
 KINDS = ("random", "medium", "medium-replay", "expert")
@@ -48,19 +47,6 @@ def parse_locomotion_name(name: str) -> tuple[str, str]:
             f"unknown locomotion data set {name!r}; valid: <{'|'.join(TASKS)}>-<{'|'.join(KINDS)}>"
         )
     return task, kind
-
-
-def load_actor(path: str | Path) -> tuple[SquashedGaussianActor, dict]:
-    """A policy file written by the collector (``expert.pt``, ``medium.pt``, snapshots)."""
-    blob = load_torch(path, "policy")
-    if not isinstance(blob, dict) or blob.get("kind") != "pebl-sac-online":
-        raise PeblError(f"policy {path}: not a locomotion policy file of pebl's SAC collector")
-    state = blob["actor"]
-    weights = [v for k, v in state.items() if k.endswith("weight")]
-    obs_dim, act_dim = weights[0].shape[1], weights[-1].shape[0] // 2
-    actor = SquashedGaussianActor(obs_dim, act_dim, tuple(blob["hidden"]), "relu")
-    actor.load_state_dict(state)
-    return actor.eval(), json.loads(blob["meta_json"])
 
 
 def file_sha256(path: str | Path) -> str:
@@ -159,7 +145,6 @@ def medium_replay(run_dir: Path, task: str, medium_step: int) -> dict[str, np.nd
     incomplete last episode is dropped. With the run's logged episode returns (in
     ``medium_replay.npz``) every replayed episode must score what training did, or the replay
     is refused (another MuJoCo build, a damaged log)."""
-    from pebl.collect.sac_online import ReplayBuffer, replay_trajectory
 
     log_path = run_dir / "medium_replay.npz"
     if not log_path.is_file():

@@ -59,6 +59,7 @@ from pebl.data import Batch
 from pebl.envs.locomotion import TASKS, gym_id, locomotion_dims, make_locomotion
 from pebl.errors import PeblError
 from pebl.io import atomic_path, load_torch, save_torch, write_json
+from pebl.nets.policies import SquashedGaussianActor
 from pebl.speed import SpeedOptions
 from pebl.trainlog import TrainingLog
 
@@ -168,6 +169,19 @@ def save_policy(path: Path, actor_state: dict, cfg: OnlineSACConfig, meta: dict)
             "meta_json": json.dumps({"config": asdict(cfg), **meta}),
         },
     )
+
+
+def load_actor(path: str | Path) -> tuple[SquashedGaussianActor, dict]:
+    """A policy file written by the collector (``expert.pt``, ``medium.pt``, snapshots)."""
+    blob = load_torch(path, "policy")
+    if not isinstance(blob, dict) or blob.get("kind") != KIND:
+        raise PeblError(f"policy {path}: not a locomotion policy file of pebl's SAC collector")
+    state = blob["actor"]
+    weights = [v for k, v in state.items() if k.endswith("weight")]
+    obs_dim, act_dim = weights[0].shape[1], weights[-1].shape[0] // 2
+    actor = SquashedGaussianActor(obs_dim, act_dim, tuple(blob["hidden"]), "relu")
+    actor.load_state_dict(state)
+    return actor.eval(), json.loads(blob["meta_json"])
 
 
 @torch.no_grad()
@@ -495,8 +509,6 @@ def select_expert(run_dir: Path, cfg: OnlineSACConfig, progress: bool = True) ->
     the final actor's included) over ``SELECT_EPISODES`` fresh episodes, write the best
     to ``expert.pt`` (last: it marks the run finished), ``expert.json``, and ``medium.pt``."""
     import shutil
-
-    from pebl.collect.locomotion import load_actor
 
     first = CANDIDATES_FROM * cfg.total_steps
     candidates = {

@@ -22,9 +22,11 @@ others: its one-line error is printed and listed in the summary, and the grid ex
 from __future__ import annotations
 
 import argparse
+import contextlib
+import fcntl
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -103,9 +105,33 @@ def check_backend_arguments(args: argparse.Namespace) -> None:
             raise PeblError("--backend ray needs Ray: pip install 'pebl[ray]'") from None
 
 
+@contextlib.contextmanager
+def dataset_lock(dataset: Path) -> Iterator[None]:
+    """Hold an exclusive lock beside ``dataset`` (blocking): the worker that gets it first
+    builds the file, the others wait and then find it built."""
+    lock = dataset.with_name(dataset.name + ".lock")
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    with lock.open("a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def keep_metrics(metrics_csv: Path, results: Path, name: str) -> None:
+    """Commit-sized copy of a run's training metrics (~4 kB a MinAtar small run) beside its
+    result file, so the value curves can be redrawn from ``results/`` alone."""
+    from pebl.io import atomic_path
+
+    if metrics_csv.exists():
+        (results / "metrics").mkdir(parents=True, exist_ok=True)
+        with atomic_path(results / "metrics" / f"{name}.csv") as tmp:
+            tmp.write_bytes(metrics_csv.read_bytes())
+
+
 def execute_run(spec: RunSpec) -> dict[str, Any]:
     """Train one run (resuming its run directory) and write its result file; returns it."""
-    from pebl.experiments.grid import keep_metrics
     from pebl.io import write_json
     from pebl.runs import run_training
 
@@ -189,8 +215,6 @@ def execute_grid(
 ) -> int:
     """Build the data sets, then run every unfinished spec on the chosen backend; returns the
     number of failed runs (their errors are printed and summarised)."""
-    from pebl.experiments.grid import dataset_lock
-
     check_backend_arguments(args)
     todo = [s for s in specs if not finished(s)]
     started_ray = bool(todo) and getattr(args, "backend", "local") == "ray" and connect_ray(args)

@@ -33,10 +33,8 @@ three files:
 from __future__ import annotations
 
 import argparse
-import contextlib
-import fcntl
 import json
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar, Generic, NamedTuple, Protocol, TypeVar
@@ -47,20 +45,6 @@ from pebl.speed import resolve_precision
 if TYPE_CHECKING:
     from pebl.experiments.backends import RunSpec
     from pebl.train import TrainConfig
-
-
-@contextlib.contextmanager
-def dataset_lock(dataset: Path) -> Iterator[None]:
-    """Hold an exclusive lock beside ``dataset`` (blocking): the worker that gets it first
-    builds the file, the others wait and then find it built."""
-    lock = dataset.with_name(dataset.name + ".lock")
-    lock.parent.mkdir(parents=True, exist_ok=True)
-    with lock.open("a") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def schedule(every: int, log_every: int, steps: int) -> int:
@@ -87,17 +71,6 @@ def reuse_result(path: Path, steps: int, episodes: int, run_dir: Path | None = N
     if stored.get("episodes") == episodes:
         return True
     return run_dir is not None and not (run_dir / "policy.pt").is_file()
-
-
-def keep_metrics(metrics_csv: Path, results: Path, name: str) -> None:
-    """Commit-sized copy of a run's training metrics (~4 kB a MinAtar small run) beside its
-    result file, so the value curves can be redrawn from ``results/`` alone."""
-    from pebl.io import atomic_path
-
-    if metrics_csv.exists():
-        (results / "metrics").mkdir(parents=True, exist_ok=True)
-        with atomic_path(results / "metrics" / f"{name}.csv") as tmp:
-            tmp.write_bytes(metrics_csv.read_bytes())
 
 
 def speed_label(result: dict[str, Any]) -> str:
