@@ -377,6 +377,23 @@ def _figures(summary: list[dict], results: Path) -> None:
                 "^",
                 COLOURS["pebl_ddqn_frozen"],
             ),
+            (
+                "pebl_ddqn_support",
+                "overestimation_mean",
+                "improved PEBL, pebl_ddqn_support (mean)",
+                "-",
+                "D",
+                COLOURS["pebl_ddqn_support"],
+            ),
+            ("bcq", "overestimation_mean", "BCQ", ":", "o", COLOURS["bcq"]),
+            (
+                "cql_discrete",
+                "overestimation_mean",
+                "discrete CQL",
+                ":",
+                "o",
+                COLOURS["cql_discrete"],
+            ),
         ]:
             s = series(game, algo, key)
             if s:
