@@ -84,6 +84,11 @@ def test_a_running_training_job_shows_its_checkpoints_step(tmp_path, monkeypatch
     monkeypatch.chdir(tmp_path)  # a grid: the steps of its unfinished runs, none started
     grid = "pebl experiment minatar --profile tiny --games breakout --algos bc,ddqn"
     assert command_progress(grid) == (0, 400)
+    torch.save({"step": 3000}, run / "state.pt")  # the SAC collector's checkpoint
+    expert = f"pebl train-expert --env mujoco:hopper --steps 10000 --run-dir {run}"
+    assert command_progress(expert) == (3000, 10000)
+    dqn = f"pebl train-expert --game breakout --steps 10000 --run-dir {run}"
+    assert command_progress(dqn) == (40, 10000)  # the DQN expert's checkpoint.pt
     assert command_progress("echo hello") is None
     assert command_progress("pebl train --no-such-option") is None  # does not parse
     q = tmp_path / "q.txt"

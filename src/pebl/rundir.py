@@ -174,11 +174,12 @@ _CHECKPOINT_KEYS = (
 )
 
 
-def checkpoint_step(run_dir: str | Path) -> int:
-    """The step of the checkpoint in ``run_dir`` (0 without one, or with one that cannot be
-    read): how far a rerun would resume from, for a grid's time estimate. Reads the file
+def checkpoint_step(run_dir: str | Path, name: str = "checkpoint.pt") -> int:
+    """The ``step`` of the checkpoint ``name`` in ``run_dir`` (0 without one, or with one that
+    cannot be read): how far a rerun would resume from, for a grid's time estimate and ``pebl
+    queue --status`` (the expert collectors' checkpoints hold a ``step`` too). Reads the file
     memory-mapped, without checking the run's identity (the run itself does that)."""
-    path = Path(run_dir) / "checkpoint.pt"
+    path = Path(run_dir) / name
     if not path.is_file():
         return 0
     try:

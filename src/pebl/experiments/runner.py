@@ -168,9 +168,9 @@ def describe_plan(name: str, runs: Sequence[PlannedRun]) -> str:
 
 
 def command_progress(command: str) -> tuple[int, int] | None:
-    """(steps trained, steps in all) of the unfinished runs a ``pebl experiment`` or ``pebl
-    train`` command line would train, from their checkpoints (``pebl queue --status``); None
-    for another command or one that does not parse."""
+    """(steps trained, steps in all) of the unfinished runs a ``pebl experiment``, ``pebl
+    train`` or ``pebl train-expert`` command line would train, from their checkpoints (``pebl
+    queue --status``); None for another command or one that does not parse."""
     import shlex
 
     from pebl.cli import build_parser
@@ -179,11 +179,14 @@ def command_progress(command: str) -> tuple[int, int] | None:
     try:
         words = shlex.split(command)
         argv = words[1:] if words and Path(words[0]).name == "pebl" else []
-        if not argv or argv[0] not in ("experiment", "train"):
+        if not argv or argv[0] not in ("experiment", "train", "train-expert"):
             return None
         args = build_parser(argv).parse_args(argv)
         if args.command == "train":
             return min(checkpoint_step(args.run_dir), args.steps), args.steps
+        if args.command == "train-expert":  # the SAC collector's state.pt, the DQN expert's
+            name = "state.pt" if args.env else "checkpoint.pt"
+            return min(checkpoint_step(args.run_dir, name), args.steps), args.steps
         chosen = grid(args.name)
         if args.profile is None:
             return None
