@@ -213,6 +213,22 @@ def test_the_time_estimate_uses_this_cpus_runs_and_names_the_algorithms_never_ru
     assert (
         f"cql_discrete not run yet: {runner.FALLBACK_SECONDS_PER_STEP} s a step" in line
     )  # DDQN's subclass: not DDQN's rate
+    # an algorithm this experiment never ran: its pebl runs in another experiment, this CPU's
+    # first; another library's result file (no identity) is not one
+    other = tmp_path / "results" / "maze2d" / "extra"
+    other.mkdir(parents=True)
+    for i, (cpu, seconds, identity) in enumerate(
+        (("slow cpu", 3000.0, {}), ("fast cpu", 500.0, {}), ("slow cpu", 1.0, None))
+    ):
+        record = {"algo": "cql_discrete", "gradient_steps": 1000, "wall_time_s": seconds}
+        record["machine"] = {"cpu": cpu}
+        if identity is not None:
+            record["identity"] = identity
+        (other / f"c{i}.json").write_text(json.dumps(record))
+    line = runner.describe_plan("minatar", plan)
+    hours = (2.0 * 1000 + 3.0 * 1000) / 3600
+    assert f"about {hours:.1f} hours" in line
+    assert "cql_discrete not run here yet: the rate of its runs in results/maze2d/)" in line
 
 
 def test_length_table_pairs_the_same_learner_on_the_same_data(tmp_path):

@@ -90,25 +90,57 @@ def experiment_arguments(p: argparse.ArgumentParser) -> None:
         q.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
-def seconds_per_step(name: str, cpu: str | None = None) -> dict[str, float]:
-    """Median wall time per gradient step of each algorithm over the result files committed
-    under ``results/<name>/`` (every profile: the estimate of a new grid's time). With ``cpu``,
-    an algorithm's runs on that CPU model alone where it has any (machines differ by ~2x)."""
+def _run_rates(
+    paths: Iterable[Path], cpu: str | None, identified: bool = False
+) -> dict[str, tuple[float, bool]]:
+    """Median wall time per gradient step of each algorithm over the result files ``paths``
+    (files that are no run result are skipped; ``identified``: also those without a pebl run's
+    ``identity``, such as another library's), and whether it is of CPU model ``cpu``'s runs:
+    with ``cpu``, an algorithm's runs on that CPU alone where it has any (machines differ by
+    ~2x)."""
     import statistics
 
     here: dict[str, list[float]] = {}
     anywhere: dict[str, list[float]] = {}
-    for path in Path("results", name).glob("*/runs/*.json"):
+    for path in paths:
         try:
             r = json.loads(path.read_text())
             algo, per_step = r["algo"], float(r["wall_time_s"]) / r["gradient_steps"]
             run_cpu = (r.get("machine") or {}).get("cpu")
-        except (ValueError, KeyError, TypeError, ZeroDivisionError, AttributeError):
+        except (ValueError, KeyError, TypeError, ZeroDivisionError, AttributeError, OSError):
+            continue
+        if not isinstance(algo, str) or (identified and "identity" not in r):
             continue
         anywhere.setdefault(algo, []).append(per_step)
         if cpu is not None and run_cpu == cpu:
             here.setdefault(algo, []).append(per_step)
-    return {algo: statistics.median(here.get(algo) or t) for algo, t in anywhere.items()}
+    return {
+        algo: (statistics.median(here.get(algo) or t), algo in here) for algo, t in anywhere.items()
+    }
+
+
+def seconds_per_step(name: str, cpu: str | None = None) -> dict[str, float]:
+    """Median wall time per gradient step of each algorithm over the result files committed
+    under ``results/<name>/`` (every profile: the estimate of a new grid's time). With ``cpu``,
+    an algorithm's runs on that CPU model alone where it has any (machines differ by ~2x)."""
+    rates = _run_rates(Path("results", name).glob("*/runs/*.json"), cpu)
+    return {algo: rate for algo, (rate, _) in rates.items()}
+
+
+def rates_elsewhere(name: str, cpu: str | None = None) -> dict[str, tuple[float, str]]:
+    """Per algorithm, its median wall time per step over the run results of the *other*
+    experiments and result folders under ``results/`` (``results/maze2d/cql_lagrange/``, ...),
+    with where they came from: the stand-in for an algorithm this experiment has not run
+    (the networks of pebl's experiments are of one size; the data's dimensions differ)."""
+    found: dict[str, tuple[float, str]] = {}
+    for other in sorted(p for p in Path("results").iterdir() if p.is_dir() and p.name != name):
+        files = (p for p in other.rglob("*.json") if "metrics" not in p.parts)
+        here = _run_rates(files, cpu, identified=True)
+        for algo, (rate, same_cpu) in here.items():
+            where = f"its runs in results/{other.name}/" + ("" if same_cpu else " on another CPU")
+            if algo not in found or (same_cpu and found[algo][1].endswith("another CPU")):
+                found[algo] = (rate, where)
+    return found
 
 
 def stand_in(algo: str, measured: Iterable[str]) -> str | None:
@@ -127,8 +159,9 @@ def stand_in(algo: str, measured: Iterable[str]) -> str | None:
 
 def describe_plan(name: str, runs: Sequence[PlannedRun]) -> str:
     """One line: how many runs, how many are done, and the estimated time of the rest (from
-    this CPU's runs where an algorithm has some; an algorithm never run takes the rate of a
-    measured one of its class (:func:`stand_in`), else a fixed guess, and is named with it).
+    this CPU's runs where an algorithm has some; an algorithm this experiment never ran takes
+    the rate of a measured one of its class (:func:`stand_in`), else its own rate in another
+    experiment (:func:`rates_elsewhere`), else a fixed guess, and is named with it).
     A started run counts only the steps after its checkpoint's; a finished one with fewer
     final-evaluation episodes than asked, whose policy is at hand, is only re-evaluated
     (:func:`pebl.experiments.grid.reuse_result`) and counts no training time."""
@@ -142,14 +175,18 @@ def describe_plan(name: str, runs: Sequence[PlannedRun]) -> str:
     started = {run: checkpoint_step(run.run_dir) for run in left if run.run_dir is not None}
     started = {run: min(step, run.steps) for run, step in started.items() if step > 0}
     assumed, guessed = [], {}
+    elsewhere = rates_elsewhere(name, cpu_model())
     for algo in sorted({run.algo for run in left if run.algo not in rates}):
         other = stand_in(algo, rates)
-        if other is None:
-            guessed[algo] = FALLBACK_SECONDS_PER_STEP
-            assumed.append(f"{algo} not run yet: {FALLBACK_SECONDS_PER_STEP} s a step assumed")
-        else:
+        if other is not None:
             guessed[algo] = rates[other]
             assumed.append(f"{algo} not run yet: {other}'s rate assumed")
+        elif algo in elsewhere:
+            guessed[algo], where = elsewhere[algo]
+            assumed.append(f"{algo} not run here yet: the rate of {where}")
+        else:
+            guessed[algo] = FALLBACK_SECONDS_PER_STEP
+            assumed.append(f"{algo} not run yet: {FALLBACK_SECONDS_PER_STEP} s a step assumed")
     rate = {**rates, **guessed}
     hours = sum(rate[run.algo] * (run.steps - started.get(run, 0)) for run in left) / 3600
     resumed = ""
