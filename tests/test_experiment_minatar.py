@@ -228,7 +228,7 @@ def test_the_time_estimate_uses_this_cpus_runs_and_names_the_algorithms_never_ru
     line = runner.describe_plan("minatar", plan)
     hours = (2.0 * 1000 + 3.0 * 1000) / 3600
     assert f"about {hours:.1f} hours" in line
-    assert "cql_discrete not run here yet: the rate of its runs in results/maze2d/)" in line
+    assert "cql_discrete not run here yet: the rate of its runs in results/maze2d/;" in line
 
 
 def test_length_table_pairs_the_same_learner_on_the_same_data(tmp_path):
@@ -274,3 +274,12 @@ def test_length_table_pairs_the_same_learner_on_the_same_data(tmp_path):
     # nothing to pair: no file
     assert write_length_table([result(75_000, 2.0, heads=3)], tmp_path / "alone") == 0
     assert not (tmp_path / "alone" / "by_length.md").exists()
+
+
+def test_the_time_estimate_needs_no_results_folder(tmp_path, monkeypatch):
+    from pebl.experiments import runner
+
+    monkeypatch.chdir(tmp_path)  # a fresh directory: no results/ at all
+    line = runner.describe_plan("minatar", [PlannedRun(tmp_path / "x.json", "ddqn", 3600)])
+    hours = runner.FALLBACK_SECONDS_PER_STEP
+    assert f"1 runs, 0 done, 1 to run: about {hours:.1f} hours" in line

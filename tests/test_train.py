@@ -331,6 +331,7 @@ def test_grid_refuses_to_mix_scales(tmp_path):
     path.write_text(json.dumps({"gradient_steps": 200, "episodes": 3, "profile": "tiny"}))
     assert reuse_result(path, 200, 3)
     assert not reuse_result(path, 200, 5)  # trained again, training re-evaluates it
+    assert reuse_result(path, 200, 2)  # more episodes than asked: kept, never lowered
     run_dir = tmp_path / "run"
     run_dir.mkdir()
     assert reuse_result(path, 200, 5, run_dir)  # no policy to re-evaluate: kept as it is
@@ -339,6 +340,12 @@ def test_grid_refuses_to_mix_scales(tmp_path):
     with pytest.raises(PeblError, match="another scale"):
         reuse_result(path, 15_000, 100)
     assert not reuse_result(tmp_path / "missing.json", 1, 1)
+    (tmp_path / "bad.json").write_text("[1, 2")
+    with pytest.raises(PeblError, match="not readable JSON"):
+        reuse_result(tmp_path / "bad.json", 1, 1)
+    (tmp_path / "list.json").write_text("[1, 2]")
+    with pytest.raises(PeblError, match="not a pebl result"):
+        reuse_result(tmp_path / "list.json", 1, 1)
     assert schedule(2_500, 500, 1_200) == 1_000 and schedule(5_000, 500, 60_000) == 5_000
 
 

@@ -33,7 +33,6 @@ three files:
 from __future__ import annotations
 
 import argparse
-import json
 from collections.abc import Callable, Mapping
 from dataclasses import replace
 from pathlib import Path
@@ -53,22 +52,30 @@ def schedule(every: int, log_every: int, steps: int) -> int:
 
 
 def reuse_result(path: Path, steps: int, episodes: int, run_dir: Path | None = None) -> bool:
-    """True if ``path`` holds a finished run at this scale. A run with another final-evaluation
-    episode count is not reused where its saved policy (``run_dir/policy.pt``) is at hand
-    (training returns it re-evaluated, see ``pebl.train``); without it (a run made on another
-    machine, its result file committed alone) the stored result is kept as it is, since the
-    only other way to more episodes is training it again. A run with another step count is an
-    error (it would silently mix into the aggregate)."""
+    """True if ``path`` holds a finished run at this scale that the grid keeps as it is: one
+    evaluated over ``episodes`` final-evaluation episodes or more (a count is never lowered:
+    the first episodes of a longer evaluation are the shorter one's), or over fewer when its
+    saved policy is not at hand (``run_dir`` given and no ``run_dir/policy.pt``: a run made on
+    another machine, its result file committed alone, which only training again could
+    evaluate further). False: not finished, or finished over fewer episodes with its policy
+    at hand or ``run_dir`` unknown (training returns it re-evaluated, see ``pebl.train``). A
+    run at another step count is an error (it would silently mix into the aggregate), and so
+    is a file that is not a result."""
+    from pebl.io import read_json
+
     if not path.exists():
         return False
-    stored = json.loads(path.read_text())
+    stored = read_json(path, "result file")
+    if not isinstance(stored, dict):
+        raise PeblError(f"result file {path}: a JSON {type(stored).__name__}, not a pebl result")
     if stored.get("gradient_steps") != steps:
         raise PeblError(
             f"{path} holds a run at another scale ({stored.get('gradient_steps')} steps, "
             f"{stored.get('episodes')} episodes; profile {stored.get('profile')}); use another "
             "--results directory"
         )
-    if stored.get("episodes") == episodes:
+    done = stored.get("episodes")
+    if isinstance(done, int) and done >= episodes:
         return True
     return run_dir is not None and not (run_dir / "policy.pt").is_file()
 
@@ -163,8 +170,8 @@ class PlannedRun(NamedTuple):
     episodes: int | None = None  # final-evaluation episodes (None: any count is finished)
 
     def finished(self) -> bool | None:
-        """True: finished at this scale (skipped); False: finished with another episode
-        count and its policy at hand (re-evaluated, not trained); None: to train."""
+        """True: finished, kept as it is (:func:`reuse_result`); False: finished over fewer
+        episodes than asked, its policy at hand (re-evaluated, not trained); None: to train."""
         if not self.result.exists():
             return None
         if self.episodes is None:

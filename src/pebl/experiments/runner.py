@@ -7,7 +7,8 @@ aggregation).
 
 Before any run starts, ``pebl experiment`` prints the grid's size and an estimate of its time
 (from the wall times of the result files already under ``results/<name>/``, this CPU model's
-where an algorithm has some; an algorithm with none is named and a rate assumed). Without
+where an algorithm has some; an algorithm with none is named with the rate assumed for it: a
+variant's measured class, its own runs in another experiment, or a fixed guess). Without
 ``--profile`` it prints that plan for the thesis protocol and stops: a days-long grid is never
 started by default.
 """
@@ -128,17 +129,21 @@ def seconds_per_step(name: str, cpu: str | None = None) -> dict[str, float]:
 
 
 def rates_elsewhere(name: str, cpu: str | None = None) -> dict[str, tuple[float, str]]:
-    """Per algorithm, its median wall time per step over the run results of the *other*
-    experiments and result folders under ``results/`` (``results/maze2d/cql_lagrange/``, ...),
-    with where they came from: the stand-in for an algorithm this experiment has not run
-    (the networks of pebl's experiments are of one size; the data's dimensions differ)."""
+    """Per algorithm, its median wall time per step over the pebl run results under the
+    *other* experiments' folders (``results/maze2d/``, with ``results/maze2d/cql_lagrange/``,
+    ...), with where they came from (this CPU's first): the stand-in for an algorithm
+    experiment ``name`` has not run (pebl's experiments' networks are of one size; the
+    data's dimensions differ)."""
     found: dict[str, tuple[float, str]] = {}
-    for other in sorted(p for p in Path("results").iterdir() if p.is_dir() and p.name != name):
-        files = (p for p in other.rglob("*.json") if "metrics" not in p.parts)
-        here = _run_rates(files, cpu, identified=True)
-        for algo, (rate, same_cpu) in here.items():
-            where = f"its runs in results/{other.name}/" + ("" if same_cpu else " on another CPU")
-            if algo not in found or (same_cpu and found[algo][1].endswith("another CPU")):
+    for other in sorted(EXPERIMENTS):
+        folder = Path("results", other)
+        if other == name or not folder.is_dir():
+            continue
+        files = (p for p in folder.rglob("*.json") if "metrics" not in p.parts)
+        for algo, (rate, same_cpu) in _run_rates(files, cpu, identified=True).items():
+            elsewhere = cpu is not None and not same_cpu
+            where = f"its runs in results/{other}/" + (" on another CPU" if elsewhere else "")
+            if algo not in found or (not elsewhere and found[algo][1].endswith("another CPU")):
                 found[algo] = (rate, where)
     return found
 
@@ -164,7 +169,8 @@ def describe_plan(name: str, runs: Sequence[PlannedRun]) -> str:
     experiment (:func:`rates_elsewhere`), else a fixed guess, and is named with it).
     A started run counts only the steps after its checkpoint's; a finished one with fewer
     final-evaluation episodes than asked, whose policy is at hand, is only re-evaluated
-    (:func:`pebl.experiments.grid.reuse_result`) and counts no training time."""
+    (:func:`pebl.experiments.grid.reuse_result`) and counts no training time. A result file
+    the grid would refuse (another scale, not readable) is refused here, before any work."""
     from pebl.provenance import cpu_model
     from pebl.rundir import checkpoint_step
 
@@ -175,8 +181,9 @@ def describe_plan(name: str, runs: Sequence[PlannedRun]) -> str:
     started = {run: checkpoint_step(run.run_dir) for run in left if run.run_dir is not None}
     started = {run: min(step, run.steps) for run, step in started.items() if step > 0}
     assumed, guessed = [], {}
-    elsewhere = rates_elsewhere(name, cpu_model())
-    for algo in sorted({run.algo for run in left if run.algo not in rates}):
+    unrated = sorted({run.algo for run in left if run.algo not in rates})
+    elsewhere = rates_elsewhere(name, cpu_model()) if unrated else {}
+    for algo in unrated:
         other = stand_in(algo, rates)
         if other is not None:
             guessed[algo] = rates[other]
@@ -194,7 +201,7 @@ def describe_plan(name: str, runs: Sequence[PlannedRun]) -> str:
         share = sum(started.values()) / sum(run.steps for run in started)
         whose = "its" if len(started) == 1 else "their"
         resumed = f" ({len(started)} started, {share:.0%} of {whose} steps done)"
-    guess = f"; {'; '.join(assumed)}" if assumed else ""
+    guess = f"; {'; '.join(assumed)}" if assumed else ""  # rates from elsewhere are named
     evaluate = f", {again} to re-evaluate over more episodes" if again else ""
     return (
         f"{len(runs)} runs, {len(runs) - len(left) - again} done{evaluate}, "
@@ -228,8 +235,9 @@ def command_progress(command: str) -> tuple[int, int] | None:
         if args.profile is None:
             return None
         args.results = str(results_dir(args.name, args.profile, args.results))
-        runs = [r for r in chosen.planned(args, chosen.profiles[args.profile]) if not r.finished()]
-    except (SystemExit, PeblError, ValueError, OSError):
+        planned = chosen.planned(args, chosen.profiles[args.profile])
+        runs = [r for r in planned if r.finished() is None]  # to train (not re-evaluate)
+    except (SystemExit, Exception):  # advisory only: a line that does not parse shows nothing
         return None
     done = sum(min(checkpoint_step(r.run_dir), r.steps) for r in runs if r.run_dir is not None)
     return done, sum(r.steps for r in runs)
