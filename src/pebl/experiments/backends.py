@@ -16,8 +16,9 @@ whichever backend ran them:
 Data sets are built by the driver before any run is dispatched, one at a time, so a data set
 is built once and never by two tasks at the same time. Finished runs (their result file
 exists at the grid's scale, ``grid.reuse_result``) are skipped, or only re-evaluated where
-more final-evaluation episodes are asked and their policy is at hand; killed ones resume. A failed run does not stop the
-others: its one-line error is printed and listed in the summary, and the grid exits 1.
+more final-evaluation episodes are asked and their policy is at hand; killed ones resume. A
+failed run does not stop the others: its one-line error is printed and listed in the summary,
+and the grid exits 1.
 """
 
 from __future__ import annotations
