@@ -2,6 +2,7 @@
 
 import subprocess
 import sys
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -38,72 +39,23 @@ def test_help_on_every_command(capsys):
 def test_unknown_command_algorithm_and_option(tiny_dataset_file, vector_dataset_files, tmp_path):
     line = one_line_error(run_cli("frobnicate"))
     assert "train" in line
-    line = one_line_error(
-        run_cli(
-            "train",
-            "--algo",
-            "nope",
-            "--dataset",
-            str(tiny_dataset_file),
-            "--run-dir",
-            str(tmp_path / "r"),
+
+    def train_error(algo: str, dataset: Path, *extra: str) -> str:
+        run = ("--run-dir", str(tmp_path / "r"))
+        return one_line_error(
+            run_cli("train", "--algo", algo, "--dataset", str(dataset), *run, *extra)
         )
-    )
+
+    line = train_error("nope", tiny_dataset_file)
     assert "pebl_ddqn" in line and "bcq" in line
-    line = one_line_error(
-        run_cli(
-            "train",
-            "--algo",
-            "ddqn",
-            "--dataset",
-            str(tiny_dataset_file),
-            "--run-dir",
-            str(tmp_path / "r"),
-            "--set",
-            "headz=3",
-        )
-    )
+    line = train_error("ddqn", tiny_dataset_file, "--set", "headz=3")
     assert "headz" in line and "learning_rate" in line
-    line = one_line_error(
-        run_cli(
-            "train",
-            "--algo",
-            "ddqn",
-            "--dataset",
-            str(tiny_dataset_file),
-            "--run-dir",
-            str(tmp_path / "r"),
-            "--set",
-            "gamma=abc",
-        )
-    )
+    line = train_error("ddqn", tiny_dataset_file, "--set", "gamma=abc")
     assert "gamma" in line
     # an algorithm for the other kind of actions, with and without an environment
-    line = one_line_error(
-        run_cli(
-            "train",
-            "--algo",
-            "pebl_sac",
-            "--dataset",
-            str(tiny_dataset_file),
-            "--run-dir",
-            str(tmp_path / "r"),
-        )
-    )
+    line = train_error("pebl_sac", tiny_dataset_file)
     assert "pebl_sac is for continuous actions but the data set's are discrete" in line
-    line = one_line_error(
-        run_cli(
-            "train",
-            "--algo",
-            "ddqn",
-            "--dataset",
-            str(vector_dataset_files["continuous"]),
-            "--env",
-            "none",
-            "--run-dir",
-            str(tmp_path / "r"),
-        )
-    )
+    line = train_error("ddqn", vector_dataset_files["continuous"], "--env", "none")
     assert "ddqn is for discrete actions but the data set's are continuous" in line
     assert not (tmp_path / "r").exists()
     line = one_line_error(
