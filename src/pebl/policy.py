@@ -494,7 +494,8 @@ def read_algorithm(path: str | Path, device: str | torch.device = "cpu"):
     calibration (``ood`` None) and takes its spaces from the environment the file names."""
     from pebl import algos
     from pebl.config import from_dict
-    from pebl.validate import check_config, check_fits, json_object, parameter_bytes
+    from pebl.memory import check_fits
+    from pebl.validate import check_config, json_object, parameter_bytes
 
     dev = _device(device)
     blob = load_torch(path, "policy")

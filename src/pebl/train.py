@@ -54,6 +54,7 @@ from pebl.envs import env_spaces, make_env
 from pebl.envs.scores import normalized_score
 from pebl.errors import Interrupted, PeblError
 from pebl.evaluate import evaluate
+from pebl.memory import check_fits
 from pebl.policy import (
     inference_module,
     policy_description,
@@ -77,7 +78,6 @@ from pebl.trainlog import TrainingLog
 from pebl.validate import (
     check_config,
     check_data_env,
-    check_fits,
     check_no_env_data,
     check_train_config,
     training_bytes,

@@ -4,9 +4,9 @@ raised before any work:
 - settings: an algorithm config (:func:`check_config`: field types, and rules by field name
   that every algorithm shares), a :class:`pebl.train.TrainConfig` (:func:`check_train_config`),
   seeds (:func:`check_seed`), devices (:func:`check_device`);
-- sizes against the machine: :func:`check_fits` (memory that can be allocated now) with
-  :func:`training_bytes` and :func:`parameter_bytes` (lower bounds, so a refusal never
-  stops a run that would have fitted);
+- sizes against the machine: :func:`training_bytes` and :func:`parameter_bytes` (lower
+  bounds, so a refusal never stops a run that would have fitted), for
+  :func:`pebl.memory.check_fits` (memory that can be allocated now);
 - data against what will use it: :func:`check_data_env` (an environment's observation and
   action spaces, and its acceptance of the evaluation seeds: :func:`check_env_seeds`) and
   :func:`check_no_env_data`;
@@ -197,37 +197,6 @@ def check_train_config(cfg: Any) -> None:
 
 
 # --------------------------------------------------------------------------- sizes
-def available_bytes(device: str | torch.device = "cpu") -> int:
-    """Memory an allocation can get now: on a CUDA device its free memory; else the kernel's
-    ``MemAvailable`` plus free swap (``/proc/meminfo``), or all physical memory where that
-    file does not exist."""
-    dev = torch.device(device)
-    if dev.type == "cuda":
-        return int(torch.cuda.mem_get_info(dev)[0])
-    try:
-        fields = {}
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            key, _, rest = line.partition(":")
-            fields[key] = int(rest.split()[0]) * 1024
-        return fields["MemAvailable"] + fields.get("SwapFree", 0)
-    except (OSError, KeyError, ValueError, IndexError):
-        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-
-
-def _gib(n: float) -> str:
-    return f"{n / 2**30:.3g} GiB"
-
-
-def check_fits(nbytes: float, what: str, device: str | torch.device = "cpu") -> None:
-    """Refuse, before allocating, work that needs more than :func:`available_bytes`."""
-    have = available_bytes(device)
-    if nbytes > have:
-        raise PeblError(
-            f"{what} needs at least {_gib(nbytes)} of memory; {torch.device(device)} "
-            f"has {_gib(have)} available"
-        )
-
-
 def _layer_weights(widths: Sequence[int], n_in: int, n_out: int) -> int:
     sizes = [n_in, *widths, n_out]
     return sum(a * b + b for a, b in zip(sizes, sizes[1:], strict=False))
@@ -466,8 +435,6 @@ __all__ = [
     "check_train_config",
     "check_seed",
     "check_device",
-    "check_fits",
-    "available_bytes",
     "parameter_bytes",
     "training_bytes",
     "check_data_env",

@@ -90,7 +90,7 @@ def check_data_fits(env_id: str, steps: int) -> None:
     import math
 
     from pebl.envs import env_spaces
-    from pebl.validate import check_fits
+    from pebl.memory import check_fits
 
     obs_shape, _ = env_spaces(env_id)
     check_fits(2 * steps * math.prod(obs_shape), f"a data set of {steps} steps")

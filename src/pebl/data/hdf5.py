@@ -159,7 +159,7 @@ def _load(f: h5py.File) -> tuple[Transitions, Tensor | None]:
 def check_header_size(dsets: list[h5py.Dataset | None]) -> None:
     """Refuse, from the headers alone, datasets whose contents exceed the memory available:
     reading them would fail, or take the machine's memory, only after a long read."""
-    from pebl.validate import check_fits
+    from pebl.memory import check_fits
 
     nbytes = sum(int(d.size) * d.dtype.itemsize for d in dsets if d is not None)
     check_fits(nbytes, "reading its arrays")
