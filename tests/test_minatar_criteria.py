@@ -150,3 +150,22 @@ def test_a_baseline_with_a_non_finite_return_is_left_out_and_named():
     ]
     cell = criteria(nan_improved)["all_seeds"][0]
     assert not cell["return_holds"] and cell["return_unsettled"]
+
+
+def test_a_third_seed_is_due_where_two_leave_a_verdict_unsettled():
+    settled = criteria(grid({0: 9.5, 1: 10.5}))
+    assert settled["further_seeds"] == []
+    unsettled = criteria(grid({0: 9.0, 1: 10.9}))  # paired differences straddle the line
+    due = unsettled["further_seeds"]
+    assert [(d["game"], d["epsilon"], d["seed"]) for d in due] == [
+        ("breakout", 0.0, 2),
+        ("breakout", 0.2, 2),
+        ("space_invaders", 0.0, 2),
+        ("space_invaders", 0.2, 2),
+    ]
+    assert due[0]["learners"] == ["pebl_ddqn_support", "bc", "bcq", "cql_discrete", "ddqn"]
+    text = criteria_markdown(unsettled, [75_000])
+    assert "## Further seeds due" in text
+    assert "- breakout ε = 0: seed 2 of pebl_ddqn_support, bc, bcq, cql_discrete, ddqn" in text
+    one_seed = criteria([r for r in grid({0: 9.0, 1: 10.9}) if r["seed"] == 0])
+    assert one_seed["further_seeds"] == []  # the protocol's second seed is due anyway

@@ -10,8 +10,9 @@ says which), so no two means of a verdict are over different seeds. Intervals ar
 percentile bootstrap over seeds of ``stats.bootstrap_ci`` (with two seeds: the two seeds'
 values). A verdict is *unsettled* when one seed ran, or when the interval of the paired
 difference to the best baseline (the learners of a cell and seed share a data set) reaches
-across the -5 % line, or the over-estimation's interval across 0; such cells are listed for
-another seed.
+across the -5 % line, or the over-estimation's interval across 0; such cells are listed, and
+where two or more seeds ran, one more seed of their learners is named as due
+(:func:`further_seeds`).
 
 The variant was chosen on development cells (``DEV_EPSILONS`` at ``DEV_SEEDS``); the table is
 written three times: development cells only, the cells it was not chosen on (every other
@@ -137,7 +138,9 @@ def role_of(seeds: Iterable[int], dev_epsilon: bool) -> str:
 
 def criteria(rows: Sequence[dict]) -> dict[str, list[dict]]:
     """The three tables: ``development``, ``held_out``, ``all_seeds``; each a list of cells
-    ``{game, epsilon, role, ...judge_cell}``, sorted by game and epsilon."""
+    ``{game, epsilon, role, ...judge_cell}``, sorted by game and epsilon; ``not_judged``
+    (the improved learner ran, no baseline on its seeds) and ``further_seeds``
+    (:func:`further_seeds`)."""
     by = _by_label(rows)
     cells = sorted({(g, e) for g, e, _ in by})
     out: dict[str, list[dict]] = {
@@ -166,7 +169,27 @@ def criteria(rows: Sequence[dict]) -> dict[str, list[dict]]:
             out["not_judged"].append(
                 {"game": game, "epsilon": eps, "seeds": sorted(runs[IMPROVED])}
             )
+    out["further_seeds"] = further_seeds(out["all_seeds"])
     return out
+
+
+def further_seeds(cells: Iterable[dict]) -> list[dict]:
+    """The seeds the rule asks for next: where two or more seeds leave a verdict unsettled
+    (an interval across its line), one more seed (the next after the highest) of the improved
+    learner and every baseline the verdict compared, and of the thesis's PEBL DDQN where it
+    ran on all of them, so the cell's means stay over shared seeds. One seed only is not
+    listed: the protocol's second seed is due anyway."""
+    due = []
+    for c in cells:
+        unsettled = c["return_unsettled"] or c["overestimation_unsettled"]
+        if len(c["seeds"]) < 2 or not unsettled:
+            continue
+        learners = [IMPROVED, *c["baselines"]]
+        if "thesis_pebl_return" in c:
+            learners.append(THESIS_PEBL)
+        seed = max(c["seeds"]) + 1
+        due.append({"game": c["game"], "epsilon": c["epsilon"], "seed": seed, "learners": learners})
+    return due
 
 
 def _table(cells: list[dict]) -> list[str]:
@@ -265,6 +288,20 @@ def criteria_markdown(tables: dict[str, list[dict]], steps: Sequence[int]) -> st
     ]
     if unsettled:
         lines += ["## Comparisons the seeds run do not settle", "", "; ".join(unsettled) + ".", ""]
+    if tables.get("further_seeds"):
+        lines += [
+            "## Further seeds due",
+            "",
+            "Where two or more seeds leave a verdict unsettled, one more seed of every learner "
+            "the verdict compares (`pebl experiment minatar --profile ... --games G --epsilons E "
+            "--seeds S --algos ...`):",
+            "",
+        ]
+        lines += [
+            f"- {d['game']} ε = {d['epsilon']:g}: seed {d['seed']} of {', '.join(d['learners'])}"
+            for d in tables["further_seeds"]
+        ]
+        lines.append("")
     if tables.get("not_judged"):
         waiting = "; ".join(
             f"{c['game']} ε = {c['epsilon']:g} (seeds {','.join(map(str, c['seeds']))})"
