@@ -283,3 +283,17 @@ def test_the_time_estimate_needs_no_results_folder(tmp_path, monkeypatch):
     line = runner.describe_plan("minatar", [PlannedRun(tmp_path / "x.json", "ddqn", 3600)])
     hours = runner.FALLBACK_SECONDS_PER_STEP
     assert f"1 runs, 0 done, 1 to run: about {hours:.1f} hours" in line
+
+
+def test_a_dry_run_prints_each_runs_state_and_writes_nothing(tmp_path, capsys):
+    args = ["experiment", "minatar", "--profile", "tiny", "--games", "breakout"]
+    args += ["--algos", "ddqn,bc", "--expert-dir", str(tmp_path / "experts")]
+    for folder in ("data", "runs", "results"):
+        args += [f"--{folder}-dir" if folder != "results" else "--results"]
+        args += [str(tmp_path / folder)]
+    assert main([*args, "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "2 runs, 0 done, 2 to run" in out
+    assert "breakout_ddqn_eps0.5_seed0  [ddqn, 200 steps]  to run" in out
+    assert "breakout_bc_eps0.5_seed0  [bc, 200 steps]  to run" in out
+    assert not any(tmp_path.iterdir())  # no data set built, no run directory, no result

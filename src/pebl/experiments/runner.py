@@ -89,6 +89,12 @@ def experiment_arguments(p: argparse.ArgumentParser) -> None:
         q.add_argument("--device", default="cpu", help="torch device of every run")
         speed_arguments(q)
         q.add_argument("--no-progress", action="store_true", help="no progress bars")
+        q.add_argument(
+            "--dry-run",
+            action="store_true",
+            help="print the plan and each run's state (done, to re-evaluate, started at step "
+            "S, to run), and run nothing",
+        )
 
 
 def _run_rates(
@@ -243,6 +249,24 @@ def command_progress(command: str) -> tuple[int, int] | None:
     return done, sum(r.steps for r in runs)
 
 
+def plan_rows(runs: Sequence[PlannedRun]) -> list[str]:
+    """One line a run, in running order: its name (the result file's), algorithm, steps and
+    state: done, to re-evaluate (more episodes, its policy at hand), started (the step of its
+    checkpoint) or to run (``pebl experiment --dry-run``)."""
+    from pebl.rundir import checkpoint_step
+
+    rows = []
+    for run in runs:
+        done = run.finished()
+        if done is None:
+            step = checkpoint_step(run.run_dir) if run.run_dir is not None else 0
+            state = f"started: step {min(step, run.steps)} of {run.steps}" if step else "to run"
+        else:
+            state = "done" if done else "to re-evaluate over more episodes"
+        rows.append(f"  {run.result.stem}  [{run.algo}, {run.steps} steps]  {state}")
+    return rows
+
+
 def experiment_main(args: argparse.Namespace) -> int:
     chosen = grid(args.name)
     check_grid_arguments(args)
@@ -258,11 +282,15 @@ def experiment_main(args: argparse.Namespace) -> int:
         )
     args.results = str(results_dir(args.name, args.profile, args.results))
     prof = chosen.profiles[args.profile]
+    planned = chosen.planned(args, prof)
     print(
         f"pebl experiment {args.name} --profile {args.profile}: "
-        f"{describe_plan(args.name, chosen.planned(args, prof))}",
+        f"{describe_plan(args.name, planned)}",
         flush=True,
     )
+    if args.dry_run:
+        print("\n".join(plan_rows(planned)))
+        return 0
     failed = chosen.run(args, prof)
     if any(Path(args.results, "runs").glob("*.json")):
         print(json.dumps(chosen.aggregate(Path(args.results))))
