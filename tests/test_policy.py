@@ -277,6 +277,8 @@ def test_evaluate_and_ensemble_stats_still_read_policy_files(tiny_dataset_file, 
     record = json.loads((tmp_path / "stats" / "e.json").read_text())  # the same numbers, and
     assert record.items() >= json.loads(ok.stdout).items()  # where they come from
     assert " ensemble-stats " in record["command"] and record["versions"]["torch"]
+    identity = json.loads((run / "result.json").read_text())["identity"]
+    assert record["policy_identity"] == identity  # which run the policy file is
     bad = run_cli(
         "ensemble-stats", str(run / "policy.pt"), "--dataset", "x", "--out", str(tmp_path)
     )

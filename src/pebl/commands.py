@@ -283,8 +283,8 @@ def ensemble_stats_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--out",
         default=None,
-        help="also write the numbers as a result file (JSON: with the command, policy file, "
-        "versions, machine and wall time)",
+        help="also write the numbers as a result file (JSON: with the command, policy file "
+        "and its run's identity, versions, machine and wall time)",
     )
 
 
@@ -318,6 +318,9 @@ def ensemble_stats_main(args: argparse.Namespace) -> int:
             record
             | {
                 "policy": str(args.policy),
+                # which run the policy file is (algorithm, config, data fingerprint, seed):
+                # the file itself is run data, so this is what identifies it from results/
+                "policy_identity": identity,
                 "seed": args.seed,
                 "command": command_line(),
                 "versions": package_versions(),
