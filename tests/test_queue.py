@@ -73,22 +73,24 @@ def test_a_job_killed_by_a_signal_is_logged_with_the_signal():
 def test_a_running_training_job_shows_its_checkpoints_step(tmp_path, monkeypatch):
     import torch
 
+    from pebl.experiments import runner
     from pebl.experiments.runner import command_progress
 
     run = tmp_path / "run"
     run.mkdir()
     torch.save({"step": 40}, run / "checkpoint.pt")
     command = f"pebl train --algo bc --dataset d.hdf5 --run-dir {run} --steps 100 --seed 0"
-    assert command_progress(command) == (40, 100)
-    assert command_progress(command.replace(str(run), str(tmp_path / "new"))) == (0, 100)
+    assert command_progress(command) == (40, 100, None)
+    assert command_progress(command.replace(str(run), str(tmp_path / "new"))) == (0, 100, None)
     monkeypatch.chdir(tmp_path)  # a grid: the steps of its unfinished runs, none started
     grid = "pebl experiment minatar --profile tiny --games breakout --algos bc,ddqn"
-    assert command_progress(grid) == (0, 400)
+    hours = 400 * runner.FALLBACK_SECONDS_PER_STEP / 3600  # no runs measured here
+    assert command_progress(grid) == (0, 400, hours)
     torch.save({"step": 3000}, run / "state.pt")  # the SAC collector's checkpoint
     expert = f"pebl train-expert --env mujoco:hopper --steps 10000 --run-dir {run}"
-    assert command_progress(expert) == (3000, 10000)
+    assert command_progress(expert) == (3000, 10000, None)
     dqn = f"pebl train-expert --game breakout --steps 10000 --run-dir {run}"
-    assert command_progress(dqn) == (40, 10000)  # the DQN expert's checkpoint.pt
+    assert command_progress(dqn) == (40, 10000, None)  # the DQN expert's checkpoint.pt
     assert command_progress("echo hello") is None
     assert command_progress("pebl train --no-such-option") is None  # does not parse
     q = tmp_path / "q.txt"

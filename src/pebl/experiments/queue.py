@@ -192,12 +192,16 @@ def is_held(lock: Path, held: set[tuple[int, int, int]]) -> bool:
 
 
 def progress(job: Job) -> str:
-    """``" (step 38000 of 75000)"`` for a running job that trains pebl runs (from their
-    checkpoints), else ``""``."""
+    """``" (step 38000 of 75000, ~1.9 h left ...)"`` for a running job that trains pebl runs
+    (from their checkpoints; the hours for grid jobs), else ``""``."""
     from pebl.experiments.runner import command_progress
 
-    steps = command_progress(job.command)
-    return "" if steps is None else f" (step {steps[0]} of {steps[1]})"
+    progress = command_progress(job.command)
+    if progress is None:
+        return ""
+    done, total, hours = progress
+    left = "" if hours is None else f", ~{hours:.1f} h left at the committed runs' pace"
+    return f" (step {done} of {total}{left})"
 
 
 def queue_status(path: Path, state: Path, waiting_shown: int = 5) -> str:

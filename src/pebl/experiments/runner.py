@@ -19,6 +19,7 @@ import argparse
 import importlib
 import json
 from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -168,15 +169,21 @@ def stand_in(algo: str, measured: Iterable[str]) -> str | None:
     return next((o for o in REGISTRY if o in measured and REGISTRY[o][0] is cls), None)
 
 
-def describe_plan(name: str, runs: Sequence[PlannedRun]) -> str:
-    """One line: how many runs, how many are done, and the estimated time of the rest (from
-    this CPU's runs where an algorithm has some; an algorithm this experiment never ran takes
-    the rate of a measured one of its class (:func:`stand_in`), else its own rate in another
-    experiment (:func:`rates_elsewhere`), else a fixed guess, and is named with it).
-    A started run counts only the steps after its checkpoint's; a finished one with fewer
-    final-evaluation episodes than asked, whose policy is at hand, is only re-evaluated
-    (:func:`pebl.experiments.grid.reuse_result`) and counts no training time. A result file
-    the grid would refuse (another scale, not readable) is refused here, before any work."""
+@dataclass(frozen=True)
+class PlanEstimate:
+    """What a grid's runs need: the runs to train (``left``), the steps their checkpoints
+    already hold (``started``), how many are only re-evaluated (``again``), the estimated hours
+    of the rest and the rates assumed for algorithms not measured here (``assumed``)."""
+
+    left: list[PlannedRun]
+    started: dict[PlannedRun, int]
+    again: int
+    hours: float
+    assumed: list[str]
+
+
+def estimate(name: str, runs: Sequence[PlannedRun]) -> PlanEstimate:
+    """The estimate :func:`describe_plan` prints (its docstring says how it is made)."""
     from pebl.provenance import cpu_model
     from pebl.rundir import checkpoint_step
 
@@ -202,25 +209,39 @@ def describe_plan(name: str, runs: Sequence[PlannedRun]) -> str:
             assumed.append(f"{algo} not run yet: {FALLBACK_SECONDS_PER_STEP} s a step assumed")
     rate = {**rates, **guessed}
     hours = sum(rate[run.algo] * (run.steps - started.get(run, 0)) for run in left) / 3600
+    return PlanEstimate(left, started, again, hours, assumed)
+
+
+def describe_plan(name: str, runs: Sequence[PlannedRun]) -> str:
+    """One line: how many runs, how many are done, and the estimated time of the rest (from
+    this CPU's runs where an algorithm has some; an algorithm this experiment never ran takes
+    the rate of a measured one of its class (:func:`stand_in`), else its own rate in another
+    experiment (:func:`rates_elsewhere`), else a fixed guess, and is named with it).
+    A started run counts only the steps after its checkpoint's; a finished one with fewer
+    final-evaluation episodes than asked, whose policy is at hand, is only re-evaluated
+    (:func:`pebl.experiments.grid.reuse_result`) and counts no training time. A result file
+    the grid would refuse (another scale, not readable) is refused here, before any work."""
+    plan = estimate(name, runs)
     resumed = ""
-    if started:
-        share = sum(started.values()) / sum(run.steps for run in started)
-        whose = "its" if len(started) == 1 else "their"
-        resumed = f" ({len(started)} started, {share:.0%} of {whose} steps done)"
-    guess = f"; {'; '.join(assumed)}" if assumed else ""  # rates from elsewhere are named
-    evaluate = f", {again} to re-evaluate over more episodes" if again else ""
+    if plan.started:
+        share = sum(plan.started.values()) / sum(run.steps for run in plan.started)
+        whose = "its" if len(plan.started) == 1 else "their"
+        resumed = f" ({len(plan.started)} started, {share:.0%} of {whose} steps done)"
+    guess = f"; {'; '.join(plan.assumed)}" if plan.assumed else ""
+    evaluate = f", {plan.again} to re-evaluate over more episodes" if plan.again else ""
     return (
-        f"{len(runs)} runs, {len(runs) - len(left) - again} done{evaluate}, "
-        f"{len(left)} to run{resumed}: about "
-        f"{hours:.1f} hours one after another on this machine (estimate from the wall "
+        f"{len(runs)} runs, {len(runs) - len(plan.left) - plan.again} done{evaluate}, "
+        f"{len(plan.left)} to run{resumed}: about "
+        f"{plan.hours:.1f} hours one after another on this machine (estimate from the wall "
         f"times in results/{name}/{guess})"
     )
 
 
-def command_progress(command: str) -> tuple[int, int] | None:
-    """(steps trained, steps in all) of the unfinished runs a ``pebl experiment``, ``pebl
-    train`` or ``pebl train-expert`` command line would train, from their checkpoints (``pebl
-    queue --status``); None for another command or one that does not parse."""
+def command_progress(command: str) -> tuple[int, int, float | None] | None:
+    """(steps trained, steps in all, estimated hours left or None) of the unfinished runs a
+    ``pebl experiment``, ``pebl train`` or ``pebl train-expert`` command line would train, from
+    their checkpoints (``pebl queue --status``; hours for grids only, by :func:`estimate`);
+    None for another command or one that does not parse."""
     import shlex
 
     from pebl.cli import build_parser
@@ -233,20 +254,18 @@ def command_progress(command: str) -> tuple[int, int] | None:
             return None
         args = build_parser(argv).parse_args(argv)
         if args.command == "train":
-            return min(checkpoint_step(args.run_dir), args.steps), args.steps
+            return min(checkpoint_step(args.run_dir), args.steps), args.steps, None
         if args.command == "train-expert":  # the SAC collector's state.pt, the DQN expert's
             name = "state.pt" if args.env else "checkpoint.pt"
-            return min(checkpoint_step(args.run_dir, name), args.steps), args.steps
+            return min(checkpoint_step(args.run_dir, name), args.steps), args.steps, None
         chosen = grid(args.name)
         if args.profile is None:
             return None
         args.results = str(results_dir(args.name, args.profile, args.results))
-        planned = chosen.planned(args, chosen.profiles[args.profile])
-        runs = [r for r in planned if r.finished() is None]  # to train (not re-evaluate)
+        plan = estimate(args.name, chosen.planned(args, chosen.profiles[args.profile]))
     except (SystemExit, Exception):  # advisory only: a line that does not parse shows nothing
         return None
-    done = sum(min(checkpoint_step(r.run_dir), r.steps) for r in runs if r.run_dir is not None)
-    return done, sum(r.steps for r in runs)
+    return sum(plan.started.values()), sum(r.steps for r in plan.left), plan.hours
 
 
 def plan_rows(runs: Sequence[PlannedRun]) -> list[str]:
