@@ -297,3 +297,29 @@ def test_a_dry_run_prints_each_runs_state_and_writes_nothing(tmp_path, capsys):
     assert "breakout_ddqn_eps0.5_seed0  [ddqn, 200 steps]  to run" in out
     assert "breakout_bc_eps0.5_seed0  [bc, 200 steps]  to run" in out
     assert not any(tmp_path.iterdir())  # no data set built, no run directory, no result
+
+
+def test_plan_rows_name_each_runs_state(tmp_path):
+    from pebl.experiments.runner import plan_rows
+
+    finished = {"gradient_steps": 1000, "episodes": 100}
+    for stem in ("done", "again"):
+        (tmp_path / f"{stem}.json").write_text(json.dumps(finished))
+    for folder in ("with_policy", "started"):
+        (tmp_path / folder).mkdir()
+    (tmp_path / "with_policy" / "policy.pt").write_bytes(b"")
+    torch.save({"step": 300}, tmp_path / "started" / "checkpoint.pt")
+    rows = plan_rows(
+        [
+            PlannedRun(tmp_path / "done.json", "bc", 1000, tmp_path / "nothing", 100),
+            PlannedRun(tmp_path / "again.json", "bc", 1000, tmp_path / "with_policy", 250),
+            PlannedRun(tmp_path / "s.json", "bc", 1000, tmp_path / "started", 250),
+            PlannedRun(tmp_path / "new.json", "bc", 1000, tmp_path / "nothing", 250),
+        ]
+    )
+    assert [row.split("]  ")[1] for row in rows] == [
+        "done",
+        "to re-evaluate over more episodes",
+        "started: step 300 of 1000",
+        "to run",
+    ]

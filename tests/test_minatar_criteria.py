@@ -169,3 +169,22 @@ def test_a_third_seed_is_due_where_two_leave_a_verdict_unsettled():
     assert "- breakout ε = 0: seed 2 of pebl_ddqn_support, bc, bcq, cql_discrete, ddqn" in text
     one_seed = criteria([r for r in grid({0: 9.0, 1: 10.9}) if r["seed"] == 0])
     assert one_seed["further_seeds"] == []  # the protocol's second seed is due anyway
+
+
+def test_the_seed_due_is_asked_only_of_the_learners_that_lack_it():
+    rows = grid({0: 9.0, 1: 10.9})
+    # seed 2 of the improved learner and bc on one cell: the others are due there, not them
+    rows += [result("pebl_ddqn_support", "breakout", 0.0, 2, 10.0, -1.0)]
+    rows += [result("bc", "breakout", 0.0, 2, 12.0)]
+    # the thesis's PEBL DDQN on both seeds of another cell: it is due there too
+    rows += [result("pebl_ddqn", "breakout", 0.2, s, 3.0, 1.0) for s in (0, 1)]
+    due = {(d["game"], d["epsilon"]): d for d in criteria(rows)["further_seeds"]}
+    assert due[("breakout", 0.0)]["seed"] == 2
+    assert due[("breakout", 0.0)]["learners"] == ["bcq", "cql_discrete", "ddqn"]
+    assert due[("breakout", 0.2)]["learners"][-1] == "pebl_ddqn"
+    # a missing over-estimation never settles with more seeds: no seed asked for
+    missing = [
+        dict(r, overestimation=None) if r["algo"] == "pebl_ddqn_support" else r
+        for r in grid({0: 9.0, 1: 10.9})
+    ]
+    assert criteria(missing)["further_seeds"] == []

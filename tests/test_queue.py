@@ -2,6 +2,8 @@
 
 from pathlib import Path
 
+import pytest
+
 from pebl.cli import main
 from pebl.experiments.queue import parse_queue, queue_status, run_queue, try_lock
 
@@ -85,7 +87,7 @@ def test_a_running_training_job_shows_its_checkpoints_step(tmp_path, monkeypatch
     monkeypatch.chdir(tmp_path)  # a grid: the steps of its unfinished runs, none started
     grid = "pebl experiment minatar --profile tiny --games breakout --algos bc,ddqn"
     hours = 400 * runner.FALLBACK_SECONDS_PER_STEP / 3600  # no runs measured here
-    assert command_progress(grid) == (0, 400, hours)
+    assert command_progress(grid) == (0, 400, pytest.approx(hours))
     torch.save({"step": 3000}, run / "state.pt")  # the SAC collector's checkpoint
     expert = f"pebl train-expert --env mujoco:hopper --steps 10000 --run-dir {run}"
     assert command_progress(expert) == (3000, 10000, None)
@@ -98,3 +100,6 @@ def test_a_running_training_job_shows_its_checkpoints_step(tmp_path, monkeypatch
     state = tmp_path / "state"
     with try_lock(state / f"{parse_queue(q)[0].key}.lock"):
         assert f"running  line 1: {tmp_path}/r.json (step 40 of 100)" in queue_status(q, state)
+    q.write_text(f"{tmp_path}/g.json :: {grid}\n")
+    with try_lock(state / f"{parse_queue(q)[0].key}.lock"):
+        assert "(step 0 of 400, ~0.0 h left one run after another)" in queue_status(q, state)

@@ -169,26 +169,38 @@ def criteria(rows: Sequence[dict]) -> dict[str, list[dict]]:
             out["not_judged"].append(
                 {"game": game, "epsilon": eps, "seeds": sorted(runs[IMPROVED])}
             )
-    out["further_seeds"] = further_seeds(out["all_seeds"])
+    out["further_seeds"] = further_seeds(out["all_seeds"], by)
     return out
 
 
-def further_seeds(cells: Iterable[dict]) -> list[dict]:
-    """The seeds the rule asks for next: where two or more seeds leave a verdict unsettled
-    (an interval across its line), one more seed (the next after the highest) of the improved
-    learner and every baseline the verdict compared, and of the thesis's PEBL DDQN where it
-    ran on all of them, so the cell's means stay over shared seeds. One seed only is not
-    listed: the protocol's second seed is due anyway."""
+def further_seeds(
+    cells: Iterable[dict], by: dict[tuple[str, float, str], dict[int, dict]]
+) -> list[dict]:
+    """The runs the seed rule asks for next: where two or more seeds leave a verdict
+    unsettled (an interval across its line), the next seed of the cell, for each learner the
+    verdict compares (the improved learner, its baselines, and the thesis's PEBL DDQN where it
+    ran on all of them) that lacks it. The next seed is the lowest the improved learner ran
+    that a compared baseline lacks (so the cell's means can use it), else the one after the
+    highest used. ``by``: (game, epsilon, label) -> seed -> result. A verdict on a value that
+    is not finite (a missing estimate) is not made settled by more seeds and asks for none;
+    one seed only is not listed either: the protocol's second seed is due anyway."""
     due = []
     for c in cells:
         unsettled = c["return_unsettled"] or c["overestimation_unsettled"]
-        if len(c["seeds"]) < 2 or not unsettled:
+        values = [*c["return"], *c["best_return"], *c["overestimation"], *c["gap_ci95"]]
+        if len(c["seeds"]) < 2 or not unsettled or not all(map(math.isfinite, values)):
             continue
         learners = [IMPROVED, *c["baselines"]]
         if "thesis_pebl_return" in c:
             learners.append(THESIS_PEBL)
-        seed = max(c["seeds"]) + 1
-        due.append({"game": c["game"], "epsilon": c["epsilon"], "seed": seed, "learners": learners})
+        seed = min(c["seeds_left_out"], default=max(c["seeds"]) + 1)
+        lacking = [
+            label for label in learners if seed not in by.get((c["game"], c["epsilon"], label), {})
+        ]
+        if lacking:
+            due.append(
+                {"game": c["game"], "epsilon": c["epsilon"], "seed": seed, "learners": lacking}
+            )
     return due
 
 

@@ -193,14 +193,15 @@ def is_held(lock: Path, held: set[tuple[int, int, int]]) -> bool:
 
 def progress(job: Job) -> str:
     """``" (step 38000 of 75000, ~1.9 h left ...)"`` for a running job that trains pebl runs
-    (from their checkpoints; the hours for grid jobs), else ``""``."""
+    (from their checkpoints; for grid jobs the hours of their plan estimate, whose assumed
+    rates ``pebl experiment --dry-run`` names), else ``""``."""
     from pebl.experiments.runner import command_progress
 
-    progress = command_progress(job.command)
-    if progress is None:
+    steps = command_progress(job.command)
+    if steps is None:
         return ""
-    done, total, hours = progress
-    left = "" if hours is None else f", ~{hours:.1f} h left at the committed runs' pace"
+    done, total, hours = steps
+    left = "" if hours is None else f", ~{hours:.1f} h left one run after another"
     return f" (step {done} of {total}{left})"
 
 

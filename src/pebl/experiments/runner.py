@@ -8,7 +8,8 @@ aggregation).
 Before any run starts, ``pebl experiment`` prints the grid's size and an estimate of its time
 (from the wall times of the result files already under ``results/<name>/``, this CPU model's
 where an algorithm has some; an algorithm with none is named with the rate assumed for it: a
-variant's measured class, its own runs in another experiment, or a fixed guess). Without
+variant's measured class, its own runs in another experiment, or a fixed guess).
+``--dry-run`` prints that and each run's state, and runs nothing. Without
 ``--profile`` it prints that plan for the thesis protocol and stops: a days-long grid is never
 started by default.
 """
