@@ -297,6 +297,13 @@ def test_a_dry_run_prints_each_runs_state_and_writes_nothing(tmp_path, capsys):
     assert "breakout_ddqn_eps0.5_seed0  [ddqn, 200 steps]  to run" in out
     assert "breakout_bc_eps0.5_seed0  [bc, 200 steps]  to run" in out
     assert not any(tmp_path.iterdir())  # no data set built, no run directory, no result
+    # without --profile: the thesis protocol's plan, its rows, exit 0 (without --dry-run: 2)
+    no_profile = [a for a in args if a not in ("--profile", "tiny")]
+    assert main([*no_profile, "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "the thesis protocol:" in out and "[ddqn, 75000 steps]  to run" in out
+    assert main(no_profile) == 2
+    assert not any(tmp_path.iterdir())
 
 
 def test_plan_rows_name_each_runs_state(tmp_path):

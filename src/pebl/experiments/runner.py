@@ -294,8 +294,11 @@ def experiment_main(args: argparse.Namespace) -> int:
     if args.profile is None:
         args.profile = "thesis"
         args.results = str(results_dir(args.name, args.profile, args.results))
-        plan = describe_plan(args.name, chosen.planned(args, chosen.profiles["thesis"]))
-        print(f"the thesis protocol: {plan}")
+        planned = chosen.planned(args, chosen.profiles["thesis"])
+        print(f"the thesis protocol: {describe_plan(args.name, planned)}")
+        if args.dry_run:
+            print("\n".join(plan_rows(planned)))
+            return 0
         raise PeblError(
             f"no --profile given: choose one of {', '.join(chosen.profiles)} "
             "(--profile thesis runs the plan above)"
