@@ -93,7 +93,8 @@ def add_backend_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def check_backend_arguments(args: argparse.Namespace) -> None:
-    """Refuse bad backend settings, a missing Ray, or an unreachable address before any run."""
+    """Refuse bad backend settings or a missing Ray before any work (an unreachable Ray
+    address is refused by :func:`connect_ray`, when a grid with runs to do starts)."""
     if getattr(args, "jobs", 1) < 1:
         raise PeblError(f"--jobs must be >= 1, got {args.jobs}")
     cpus = getattr(args, "cpus_per_run", None)
