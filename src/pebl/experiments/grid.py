@@ -286,6 +286,12 @@ class Grid(Generic[CellT, ProfileT]):
         """Tables and figures from ``results/runs/*.json``; returns a short summary."""
         raise NotImplementedError
 
+    def select(self, results: Path, against: Path) -> dict[str, str] | None:
+        """Judge the tagged candidate runs in ``results`` against the grid in ``against`` by
+        the family's selection rule, writing its files; label -> verdict. None: the family
+        has no selection rule (``pebl plot --against`` is refused for it)."""
+        return None
+
     # ---------------------------------------------------------------- shared
     def add_arguments(self, p: argparse.ArgumentParser) -> None:
         """The grid's options: its axes, then those every grid has."""

@@ -144,6 +144,13 @@ class MinAtarGrid(Grid[tuple[str, float], Profile]):
     def aggregate(self, results: Path) -> dict[str, Any]:
         return aggregate(results)
 
+    def select(self, results: Path, against: Path) -> dict[str, str] | None:
+        from pebl.experiments.minatar_selection import write_selection
+
+        return write_selection(
+            load_results(results), load_results(against), GAMES, results, against
+        )
+
 
 GRID = MinAtarGrid()
 

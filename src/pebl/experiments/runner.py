@@ -324,6 +324,13 @@ def plot_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("name", choices=list(EXPERIMENTS))
     p.add_argument("--profile", default="thesis", help="whose results: " + PROFILE_HELP)
     p.add_argument("--results", default=None, help="default: results/<name>/<profile>")
+    p.add_argument(
+        "--against",
+        default=None,
+        help="minatar: a grid's results directory; the tagged candidate runs in --results are "
+        "judged against its improved PEBL and baselines on the development cells "
+        "(selection.md, src/pebl/experiments/minatar_selection.py)",
+    )
 
 
 def plot_main(args: argparse.Namespace) -> int:
@@ -332,5 +339,17 @@ def plot_main(args: argparse.Namespace) -> int:
         raise PeblError(
             f"unknown profile {args.profile!r}; choose from {', '.join(chosen.profiles)}"
         )
-    print(json.dumps(chosen.aggregate(results_dir(args.name, args.profile, args.results))))
+    results = results_dir(args.name, args.profile, args.results)
+    against = None if args.against is None else Path(args.against)
+    if against is not None:
+        if type(chosen).select is Grid.select:
+            raise PeblError(f"--against: pebl plot {args.name} has no selection rule")
+        if not any((against / "runs").glob("*.json")):
+            raise PeblError(f"--against: no result files under {against / 'runs'}")
+    # the selection first: a candidate set it refuses leaves no tables rewritten
+    selection = None if against is None else chosen.select(results, against)
+    summary = chosen.aggregate(results)
+    if selection is not None:
+        summary["selection"] = selection
+    print(json.dumps(summary))
     return 0

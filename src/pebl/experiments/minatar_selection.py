@@ -1,0 +1,187 @@
+"""A candidate variant's selection on the development cells, against a grid's runs
+(``selection.md``; results/minatar/ablation-75k/README.md states the rule).
+
+Candidates are the tagged runs of one folder (``<algo>-<tag>`` labels), judged against the
+improved PEBL (``pebl_ddqn_support``) and the baselines of another folder (the grid) on the
+development cells: every game at ``DEV_EPSILONS``, seeds ``DEV_SEEDS``, at the candidates'
+step count. A candidate is *accepted* when, over all those cells,
+
+1. its mean of return / best baseline return (best of BC, BCQ, DDQN, discrete CQL in the
+   cell, same data set, seed and steps) is higher than the improved PEBL's, and
+2. its over-estimation of the ensemble mean at s0 is <= 0 in every cell;
+
+*rejected* when every cell has run and either fails; *pending* while a cell lacks the
+candidate, the improved PEBL or a baseline (each missing run is named).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from pebl.errors import PeblError
+from pebl.experiments.grid import run_label
+from pebl.experiments.minatar_criteria import BASELINES, DEV_EPSILONS, DEV_SEEDS, IMPROVED
+from pebl.experiments.stats import steps_text
+
+Key = tuple[str, float, str, int]  # game, epsilon, label, seed
+
+
+def _index(rows: Sequence[dict], steps: int | None = None) -> dict[Key, dict]:
+    out = {}
+    for r in rows:
+        if steps is not None and int(r["gradient_steps"]) != steps:
+            continue
+        game = r["env"].partition(":")[2]
+        out[(game, float(r["dataset"]["epsilon"]), run_label(r), int(r["seed"]))] = r
+    return out
+
+
+def _overestimation(result: dict) -> float:
+    value = (result.get("overestimation") or {}).get("mean")
+    return float("nan") if value is None else float(value)
+
+
+def _score(result: dict, best: float) -> dict[str, float]:
+    ret = float(result["return_mean"])
+    ratio = ret / best if best > 0 else float("nan")
+    return {"return": ret, "ratio": ratio, "overestimation": _overestimation(result)}
+
+
+def select(candidates: Sequence[dict], grid: Sequence[dict], games: Sequence[str]) -> dict:
+    """The rule's verdict for each candidate label: ``{"steps", "cells", "candidates"}``;
+    ``cells``: one entry per development cell and seed with the best baseline and each
+    learner's return, ratio and over-estimation; ``candidates``: label -> verdict."""
+    steps_seen = {int(r["gradient_steps"]) for r in candidates}
+    if len(steps_seen) != 1:
+        raise PeblError(
+            "selection: the candidates must share one step count, got "
+            + (", ".join(map(str, sorted(steps_seen))) or "no runs")
+        )
+    steps = steps_seen.pop()
+    ours, theirs = _index(candidates), _index(grid, steps)
+    labels = sorted({label for _, _, label, _ in ours if label not in (IMPROVED, *BASELINES)})
+    if not labels:
+        raise PeblError("selection: no tagged candidate runs (labels <algo>-<tag>) to judge")
+    cells: list[dict[str, Any]] = []
+    missing: dict[str, list[str]] = {label: [] for label in labels}
+    for game in games:
+        for eps in DEV_EPSILONS:
+            for seed in DEV_SEEDS:
+                where = f"{game} ε = {eps:g} seed {seed}"
+                present = {
+                    b: theirs[(game, eps, b, seed)]
+                    for b in BASELINES
+                    if (game, eps, b, seed) in theirs
+                }
+                lacking = [b for b in BASELINES if b not in present]
+                if (game, eps, IMPROVED, seed) not in theirs:
+                    lacking.append(IMPROVED)
+                entry: dict[str, Any] = {"game": game, "epsilon": eps, "seed": seed}
+                if present:
+                    best = max(present, key=lambda b: float(present[b]["return_mean"]))
+                    entry["best_baseline"] = best
+                    entry["best_return"] = float(present[best]["return_mean"])
+                entry["lacking"] = lacking
+                entry["scores"] = {}
+                for label in [IMPROVED, *labels]:
+                    run = (theirs if label == IMPROVED else ours).get((game, eps, label, seed))
+                    if run is None:
+                        if label != IMPROVED:
+                            missing[label].append(f"{label} at {where}")
+                        continue
+                    if "best_return" in entry:
+                        entry["scores"][label] = _score(run, entry["best_return"])
+                for label in labels:
+                    missing[label] += [f"{b} at {where}" for b in lacking]
+                cells.append(entry)
+    verdicts = {label: _verdict(label, cells, missing[label]) for label in labels}
+    return {"steps": steps, "cells": cells, "candidates": verdicts}
+
+
+def _verdict(label: str, cells: list[dict], missing: list[str]) -> dict[str, Any]:
+    if missing:
+        return {"verdict": "pending", "missing": missing}
+    ours = [c["scores"][label] for c in cells]
+    base = [c["scores"][IMPROVED] for c in cells]
+    ratio = sum(s["ratio"] for s in ours) / len(ours)
+    improved_ratio = sum(s["ratio"] for s in base) / len(base)
+    higher = ratio > improved_ratio  # False for a NaN
+    below = [s["overestimation"] <= 0.0 for s in ours]  # False for a missing estimate
+    reasons = []
+    if not higher:
+        reasons.append(f"mean ratio {ratio:.3f} is not above {IMPROVED}'s {improved_ratio:.3f}")
+    for c, ok in zip(cells, below, strict=True):
+        if not ok:
+            over = c["scores"][label]["overestimation"]
+            reasons.append(
+                f"over-estimation {over:+.2f} > 0 at {c['game']} ε = {c['epsilon']:g}"
+                if math.isfinite(over)
+                else f"no over-estimation at {c['game']} ε = {c['epsilon']:g}"
+            )
+    return {
+        "verdict": "accepted" if higher and all(below) else "rejected",
+        "mean_ratio": ratio,
+        "improved_mean_ratio": improved_ratio,
+        "reasons": reasons,
+    }
+
+
+def selection_markdown(result: dict, against: Path) -> str:
+    labels = list(result["candidates"])
+    lines = [
+        f"# Candidates against {IMPROVED} on the development cells, "
+        f"{steps_text([result['steps']])} gradient steps",
+        "",
+        "Written by `pebl plot minatar --against "
+        f"{against}` (`src/pebl/experiments/minatar_selection.py`, which states the rule).",
+        "Each learner's return, its ratio to the cell's best baseline (best of "
+        f"{', '.join(BASELINES)}; same data set, seed and steps, from `{against}`) and its",
+        "over-estimation of the ensemble mean at s₀.",
+        "",
+        "| game | ε | seed | best baseline | " + " | ".join([IMPROVED, *labels]) + " |",
+        "|---|---:|---:|---|" + "---:|" * (1 + len(labels)),
+    ]
+    for c in result["cells"]:
+        best = f"{c['best_baseline']} {c['best_return']:.2f}" if "best_baseline" in c else "—"
+        if c["lacking"]:
+            best += f" (no {', '.join(c['lacking'])})"
+        row = [c["game"], f"{c['epsilon']:g}", str(c["seed"]), best]
+        for label in [IMPROVED, *labels]:
+            s = c["scores"].get(label)
+            row.append(
+                "—"
+                if s is None
+                else f"{s['return']:.2f} (×{s['ratio']:.2f}, {s['overestimation']:+.2f})"
+            )
+        lines.append("| " + " | ".join(row) + " |")
+    lines += ["", "## Verdicts", ""]
+    for label, v in result["candidates"].items():
+        if v["verdict"] == "pending":
+            lines.append(f"- `{label}`: **pending**; not yet run: {'; '.join(v['missing'])}.")
+            continue
+        text = (
+            f"- `{label}`: **{v['verdict']}**: mean ratio {v['mean_ratio']:.3f} against "
+            f"{IMPROVED}'s {v['improved_mean_ratio']:.3f}"
+        )
+        lines.append(text + (f"; {'; '.join(v['reasons'])}." if v["reasons"] else "."))
+    return "\n".join(lines) + "\n"
+
+
+def write_selection(
+    candidates: Sequence[dict],
+    grid: Sequence[dict],
+    games: Sequence[str],
+    results: Path,
+    against: Path,
+) -> dict[str, str]:
+    """``selection.json`` and ``selection.md`` in ``results``; returns label -> verdict."""
+    from pebl.io import atomic_path, write_json
+
+    result = select(candidates, grid, games)
+    write_json(results / "selection.json", result)
+    with atomic_path(results / "selection.md") as tmp:
+        tmp.write_text(selection_markdown(result, against))
+    return {label: v["verdict"] for label, v in result["candidates"].items()}

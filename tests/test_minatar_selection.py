@@ -1,0 +1,113 @@
+"""A candidate's selection rule on the development cells (experiments/minatar_selection.py)."""
+
+import json
+
+import pytest
+
+from pebl.cli import main
+from pebl.errors import PeblError
+from pebl.experiments.minatar_selection import select, selection_markdown
+
+GAMES = ("breakout", "space_invaders")
+CELLS = [(g, e) for g in GAMES for e in (0.2, 0.8)]
+
+
+def result(algo, game, eps, ret, over=-1.0, tag=None, seed=0, steps=75_000):
+    row = {
+        "algo": algo,
+        "env": f"minatar:{game}",
+        "dataset": {"epsilon": eps},
+        "seed": seed,
+        "gradient_steps": steps,
+        "episodes": 250,
+        "identity": {"config": {}},
+        "return_mean": ret,
+        "overestimation": {"mean": over},
+    }
+    if tag:
+        row["tag"] = tag
+    return row
+
+
+def grid(improved=9.0, skip=()):
+    """Every development cell: baselines bc 10, bcq 8, ddqn 2, cql 5; the improved PEBL."""
+    rows = []
+    for game, eps in CELLS:
+        for algo, ret in (("bc", 10.0), ("bcq", 8.0), ("ddqn", 2.0), ("cql_discrete", 5.0)):
+            if (algo, game, eps) not in skip:
+                rows.append(result(algo, game, eps, ret))
+        rows.append(result("pebl_ddqn_support", game, eps, improved))
+        rows.append(result("bc", game, eps, 50.0, steps=15_000))  # another step count: ignored
+    return rows
+
+
+def candidates(returns, over=-0.5):
+    return [
+        result("pebl_ddqn_support", g, e, r, over, tag="cy0.01")
+        for (g, e), r in zip(CELLS, returns, strict=True)
+    ]
+
+
+def test_a_candidate_above_the_improved_pebl_everywhere_below_zero_is_accepted():
+    # ratios to the best baseline (bc, 10): 1.0, 0.8, 0.9, 1.1 -> mean 0.95 > 0.9
+    out = select(candidates([10.0, 8.0, 9.0, 11.0]), grid(), GAMES)
+    verdict = out["candidates"]["pebl_ddqn_support-cy0.01"]
+    assert verdict["verdict"] == "accepted"
+    assert verdict["mean_ratio"] == pytest.approx(0.95)
+    assert verdict["improved_mean_ratio"] == pytest.approx(0.9)
+    assert out["steps"] == 75_000 and len(out["cells"]) == 4
+    assert all(c["best_baseline"] == "bc" and c["best_return"] == 10.0 for c in out["cells"])
+
+
+def test_equal_mean_ratio_or_one_positive_over_estimation_is_rejected():
+    same = select(candidates([9.0] * 4), grid(), GAMES)["candidates"]["pebl_ddqn_support-cy0.01"]
+    assert same["verdict"] == "rejected" and "not above" in same["reasons"][0]
+    rows = candidates([12.0] * 4)
+    rows[2]["overestimation"]["mean"] = 0.1  # space_invaders eps 0.2
+    over = select(rows, grid(), GAMES)["candidates"]["pebl_ddqn_support-cy0.01"]
+    assert over["verdict"] == "rejected"
+    assert over["reasons"] == ["over-estimation +0.10 > 0 at space_invaders ε = 0.2"]
+    rows[2]["overestimation"] = None  # no estimate: not shown to be <= 0
+    assert select(rows, grid(), GAMES)["candidates"]["pebl_ddqn_support-cy0.01"]["reasons"] == [
+        "no over-estimation at space_invaders ε = 0.2"
+    ]
+
+
+def test_a_missing_baseline_or_candidate_cell_leaves_it_pending_and_named():
+    rows = candidates([12.0] * 4)[:3]  # no space_invaders eps 0.8
+    out = select(rows, grid(skip={("bcq", "breakout", 0.8)}), GAMES)
+    verdict = out["candidates"]["pebl_ddqn_support-cy0.01"]
+    assert verdict["verdict"] == "pending"
+    assert verdict["missing"] == [
+        "bcq at breakout ε = 0.8 seed 0",
+        "pebl_ddqn_support-cy0.01 at space_invaders ε = 0.8 seed 0",
+    ]
+    text = selection_markdown(out, "results/minatar/thesis-steps")
+    assert "(no bcq)" in text and "**pending**" in text
+
+
+def test_candidates_at_several_step_counts_or_untagged_are_refused():
+    rows = candidates([12.0] * 4)
+    rows[0]["gradient_steps"] = 15_000
+    with pytest.raises(PeblError, match="one step count"):
+        select(rows, grid(), GAMES)
+    with pytest.raises(PeblError, match="no tagged candidate"):
+        select([result("bc", "breakout", 0.2, 1.0)], grid(), GAMES)
+
+
+def test_plot_against_writes_the_selection_and_refuses_other_grids(tmp_path, capsys):
+    ours, theirs = tmp_path / "ours", tmp_path / "grid"
+    for folder, rows in ((ours, candidates([10.0, 8.0, 9.0, 11.0])), (theirs, grid())):
+        (folder / "runs").mkdir(parents=True)
+        for i, row in enumerate(rows):
+            (folder / "runs" / f"{i}.json").write_text(json.dumps(row))
+    assert main(["plot", "minatar", "--results", str(ours), "--against", str(theirs)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["selection"] == {"pebl_ddqn_support-cy0.01": "accepted"}
+    assert "**accepted**" in (ours / "selection.md").read_text()
+    assert main(["plot", "maze2d", "--results", str(ours), "--against", str(theirs)]) == 2
+    err = capsys.readouterr().err
+    assert "no selection rule" in err and len(err.strip().splitlines()) == 1
+    nothing = str(tmp_path / "nothing")
+    assert main(["plot", "minatar", "--results", str(ours), "--against", nothing]) == 2
+    assert "no result files" in capsys.readouterr().err
