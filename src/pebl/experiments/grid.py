@@ -178,6 +178,13 @@ class PlannedRun(NamedTuple):
             return True
         return reuse_result(self.result, self.steps, self.episodes, self.run_dir)
 
+    def started_step(self) -> int:
+        """The step its run directory's checkpoint holds, at most ``steps`` (0: none, or no
+        run directory known): what a rerun would resume from."""
+        from pebl.rundir import checkpoint_step
+
+        return 0 if self.run_dir is None else min(checkpoint_step(self.run_dir), self.steps)
+
 
 def planned_from(specs: list[RunSpec]) -> list[PlannedRun]:
     """The plan of each run spec, in running order."""

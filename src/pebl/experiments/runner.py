@@ -186,14 +186,12 @@ class PlanEstimate:
 def estimate(name: str, runs: Sequence[PlannedRun]) -> PlanEstimate:
     """The estimate :func:`describe_plan` prints (its docstring says how it is made)."""
     from pebl.provenance import cpu_model
-    from pebl.rundir import checkpoint_step
 
     rates = seconds_per_step(name, cpu_model())
     state = [run.finished() for run in runs]
     left = [run for run, done in zip(runs, state, strict=True) if done is None]
     again = sum(done is False for done in state)  # re-evaluated only: minutes, not counted
-    started = {run: checkpoint_step(run.run_dir) for run in left if run.run_dir is not None}
-    started = {run: min(step, run.steps) for run, step in started.items() if step > 0}
+    started = {run: step for run in left if (step := run.started_step()) > 0}
     assumed, guessed = [], {}
     unrated = sorted({run.algo for run in left if run.algo not in rates})
     elsewhere = rates_elsewhere(name, cpu_model()) if unrated else {}
@@ -273,14 +271,12 @@ def plan_rows(runs: Sequence[PlannedRun]) -> list[str]:
     """One line a run, in running order: its name (the result file's), algorithm, steps and
     state: done, to re-evaluate (more episodes, its policy at hand), started (the step of its
     checkpoint) or to run (``pebl experiment --dry-run``)."""
-    from pebl.rundir import checkpoint_step
-
     rows = []
     for run in runs:
         done = run.finished()
         if done is None:
-            step = checkpoint_step(run.run_dir) if run.run_dir is not None else 0
-            state = f"started: step {min(step, run.steps)} of {run.steps}" if step else "to run"
+            step = run.started_step()
+            state = f"started: step {step} of {run.steps}" if step else "to run"
         else:
             state = "done" if done else "to re-evaluate over more episodes"
         rows.append(f"  {run.result.stem}  [{run.algo}, {run.steps} steps]  {state}")
