@@ -93,3 +93,33 @@ def test_continuous_stats_probe_uniform_actions_in_the_box():
     again = ensemble_stats(Continuous(), data, states=n, chunk=4096)
     assert again == stats  # seeded
     assert "sigma_other_actions" not in stats
+
+
+@pytest.mark.parametrize("prior_torso, beta", [("shared", 3.0), ("frozen", 3.0), ("shared", 0.0)])
+def test_pebl_ddqn_spread_splits_into_its_heads_and_its_priors(prior_torso, beta):
+    from pebl.algos.pebl_ddqn import PeblDDQN, PeblDDQNConfig
+
+    torch.manual_seed(0)
+    config = PeblDDQNConfig(heads=4, hidden=(16,), prior_scale=beta, prior_torso=prior_torso)
+    algo = PeblDDQN((4, 10, 10), 3, config)
+    obs = torch.rand(64, 4, 10, 10)
+    action = torch.randint(3, (64,))
+    heads, priors = algo.value_parts(obs, action)
+    # the two terms add up to each head's value
+    q = algo.q(obs).gather(2, action.view(1, -1, 1).expand(4, -1, 1)).squeeze(2)
+    torch.testing.assert_close(heads + priors, q)
+    data = Transitions(
+        observations=obs,
+        actions=action,
+        rewards=torch.zeros(64),
+        terminals=torch.zeros(64, dtype=torch.bool),
+        timeouts=torch.zeros(64, dtype=torch.bool),
+        next_observations=obs,
+    )
+    stats = ensemble_stats(algo, data, n_actions=3, states=64)
+    assert stats["sigma_data_actions_heads"] > 0
+    if beta == 0.0:
+        assert stats["sigma_data_actions_priors"] == 0.0
+        assert stats["sigma_data_actions_heads"] == pytest.approx(stats["sigma_data_actions"])
+    else:
+        assert stats["sigma_data_actions_priors"] > 0

@@ -41,7 +41,12 @@ def ensemble_stats(
     uniformly from [-1, 1]^d a state, seeded: the box pebl's continuous policies act in, far
     from the data's actions on narrow data) and ``policy_data_distance`` (the squared
     difference between the agent's and the data's action, averaged over the action's
-    dimensions and the states: PEBL SAC's training metric ``action_gap``).
+    dimensions and the states: PEBL SAC's training metric ``action_gap``). Where the
+    algorithm splits each head's value into its trained head and its randomized prior
+    (``value_parts``: PEBL DDQN), ``sigma_data_actions_heads`` and ``sigma_data_actions_priors``
+    are the spreads over heads of those two terms at the data's actions: a spread that is
+    mostly the priors' is noise the training never shaped, one that is the heads' is
+    disagreement the data left open.
     """
     probe = algo.value(data.observations[:1], data.actions[:1])
     if probe is None or probe.std is None:
@@ -59,9 +64,14 @@ def ensemble_stats(
     def add(key: str, value: Tensor) -> None:
         sums.setdefault(key, []).append(value.reshape(-1))
 
+    parts = getattr(algo, "value_parts", None)
     for rows in index.split(chunk):
         obs, action = data.observations[rows], data.actions[rows]
         at_data = algo.value(obs, action)
+        if parts is not None:
+            heads, priors = parts(obs, action)
+            add("sigma_data_actions_heads", heads.std(0))
+            add("sigma_data_actions_priors", priors.std(0))
         policy = algo.act(obs, deterministic=True)
         at_policy = algo.value(obs, policy)
         add("sigma_data_actions", at_data.std)

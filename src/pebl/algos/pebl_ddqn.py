@@ -334,6 +334,15 @@ class PeblDDQN(Algorithm):
         return self.pessimistic(q, self.c_pi, logits).argmax(-1)
 
     @torch.no_grad()
+    def value_parts(self, obs: Tensor, action: Tensor) -> tuple[Tensor, Tensor]:
+        """Each head's value at ``action`` split into its trained head's and its prior's
+        terms, ``[H, B]`` each (``pebl ensemble-stats``: which of the two the spread comes
+        from)."""
+        idx = action.view(1, -1, 1).expand(self.config.heads, -1, 1)
+        trainable, prior = self.q.parts(obs)
+        return trainable.gather(2, idx).squeeze(2), prior.gather(2, idx).squeeze(2)
+
+    @torch.no_grad()
     def value(self, obs: Tensor, action: Tensor) -> ValueEstimate:
         q = self.q(obs)
         idx = action.view(1, -1, 1).expand(q.shape[0], -1, 1)

@@ -98,6 +98,18 @@ class EnsembleQNetwork(nn.Module):
         """``prior``: the frozen torso's ``prior_values(obs)``, when already known."""
         return self.values_and_logits(obs, prior)[0]
 
+    @torch.no_grad()
+    def parts(self, obs: Tensor) -> tuple[Tensor, Tensor]:
+        """The two terms of each head's values, ``f_k(obs)`` and ``beta * p_k(obs)``, each
+        ``[H, B, |A|]`` (their sum is :meth:`forward`'s output; zeros for beta = 0)."""
+        features = self.torso(obs)
+        trainable = self.heads.trainable(features)
+        if self.heads.beta == 0.0:
+            return trainable, torch.zeros_like(trainable)
+        if self.prior_torso is None:
+            return trainable, self.heads.beta * self.heads.prior(features)
+        return trainable, self.prior_values(obs)
+
     def values_and_logits(
         self, obs: Tensor, prior: Tensor | None = None
     ) -> tuple[Tensor, Tensor | None]:
