@@ -25,7 +25,7 @@ from typing import Any
 from pebl.errors import PeblError
 from pebl.experiments.grid import TAG_PATTERN, Grid, name_list, run_label, speed_label
 from pebl.experiments.locomotion_criteria import task_and_kind, write_criteria
-from pebl.experiments.stats import bootstrap_ci
+from pebl.experiments.stats import bootstrap_ci, seed_band, steps_axis
 
 TASKS = ("halfcheetah", "hopper", "walker2d")
 KINDS = ("random", "medium", "medium-replay", "expert")
@@ -322,7 +322,6 @@ def _curves(rows: list[dict], results: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
     from pebl.envs.scores import normalized_score
     from pebl.io import atomic_path
@@ -352,19 +351,9 @@ def _curves(rows: list[dict], results: Path) -> None:
                             for c in r["learning_curve"]
                         }
                     )
-            if not curves:
-                continue
-            steps = sorted(set.intersection(*(set(c) for c in curves)))
-            values = np.array([[c[s] for s in steps] for c in curves])
-            ax.plot(
-                steps,
-                values.mean(0),
-                color=f"C{i}",
-                label=f"{display_name(label)} ({len(curves)} seed{'s' if len(curves) > 1 else ''})",
-            )
-            if len(curves) > 1:
-                ax.fill_between(steps, values.min(0), values.max(0), color=f"C{i}", alpha=0.2)
+            seed_band(ax, curves, f"C{i}", display_name(label))
         ax.set(title=f"{task}-{kind}", xlabel="gradient steps", ylabel="normalised score")
+        steps_axis(ax)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7)
     for ax in list(axes.flat)[len(panels) :]:
@@ -473,6 +462,8 @@ def _pessimism(
                 label="the data's mean discounted return to go",
             )
         value.set(xlabel="gradient steps")
+        for ax in axes[:, j]:
+            steps_axis(ax)
         value.legend(fontsize=7)
     write_pessimism_table(panels, results, returns_to_go)
     axes[0, 0].set_ylabel("pessimism")

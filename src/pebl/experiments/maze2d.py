@@ -22,7 +22,7 @@ from typing import Any
 
 from pebl.errors import PeblError
 from pebl.experiments.grid import Grid, name_list, speed_label
-from pebl.experiments.stats import bootstrap_ci
+from pebl.experiments.stats import bootstrap_ci, seed_band, steps_axis
 
 MAZES = ("umaze", "medium", "large")
 ALGOS = ("pebl_sac", "sac", "bc_gaussian", "bcq_vae", "cql")
@@ -251,6 +251,9 @@ def run_table(rows: list[dict]) -> str:
 
 
 def _curves(rows: list[dict], results: Path) -> None:
+    """``curves.png``: per maze, the return during training (top) and the mean Q on the
+    data's actions (bottom; BC has none), one line per algorithm (mean over seeds) in a band
+    from the lowest to the highest seed."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -259,39 +262,41 @@ def _curves(rows: list[dict], results: Path) -> None:
     from pebl.io import atomic_path
 
     mazes = [m for m in MAZES if any(r["env"].endswith(m) for r in rows)]
+    algos = [*ALGOS, *sorted({r["algo"] for r in rows} - set(ALGOS))]
     fig, axes = plt.subplots(2, len(mazes), figsize=(4.5 * len(mazes), 6.5), squeeze=False)
     for col, maze in enumerate(mazes):
-        for r in (r for r in rows if r["env"] == f"maze2d:{maze}"):
-            label = f"{r['algo']} s{r['seed']}"
-            # one colour per algorithm in both rows (BC has no Q curve), one line style per seed
-            style = {
-                "color": f"C{ALGOS.index(r['algo']) if r['algo'] in ALGOS else len(ALGOS)}",
-                "linestyle": ("-", "--", ":", "-.")[r["seed"] % 4],
-                "label": label,
-            }
-            curve = r.get("learning_curve") or []
-            if curve:
-                axes[0][col].plot(
-                    [c["step"] for c in curve], [c["return_mean"] for c in curve], **style
-                )
-            # the copy kept beside the results (commit-sized), else the run directory's
-            kept = results / "metrics" / f"{run_name(maze, r['algo'], r['seed'])}.csv"
-            path = kept if kept.is_file() else Path(r.get("metrics_csv", ""))
-            if path.is_file():
-                with path.open() as f:
-                    data = list(csv.DictReader(f))
-                key = next((k for k in ("q_data_mean", "q_mean") if data and k in data[0]), None)
-                if key:
-                    axes[1][col].plot(
-                        [int(d["step"]) for d in data], [float(d[key]) for d in data], **style
-                    )
+        for i, algo in enumerate(algos):
+            runs = [r for r in rows if r["env"] == f"maze2d:{maze}" and r["algo"] == algo]
+            returns = [
+                {c["step"]: c["return_mean"] for c in r["learning_curve"]}
+                for r in runs
+                if r.get("learning_curve")
+            ]
+            values = [q for q in (_q_curve(r, maze, results) for r in runs) if q]
+            seed_band(axes[0][col], returns, f"C{i}", algo)
+            seed_band(axes[1][col], values, f"C{i}", algo)
         axes[0][col].set(title=f"maze2d-{maze}", xlabel="gradient steps", ylabel="return")
         axes[1][col].set(xlabel="gradient steps", ylabel="Q on data actions")
-        axes[0][col].legend(fontsize=6)
+        steps_axis(axes[0][col])
+        steps_axis(axes[1][col])
+        axes[0][col].legend(fontsize=7)
     fig.tight_layout()
     with atomic_path(results / "curves.png") as tmp:
         fig.savefig(tmp, format="png", dpi=110)
     plt.close(fig)
+
+
+def _q_curve(result: dict, maze: str, results: Path) -> dict[int, float]:
+    """A run's logged mean Q on the data's actions, step -> value ({} where none): from the
+    copy of its metrics kept beside the results (commit-sized), else its run directory's."""
+    kept = results / "metrics" / f"{run_name(maze, result['algo'], result['seed'])}.csv"
+    path = kept if kept.is_file() else Path(result.get("metrics_csv", ""))
+    if not path.is_file():
+        return {}
+    with path.open() as f:
+        data = list(csv.DictReader(f))
+    key = next((k for k in ("q_data_mean", "q_mean") if data and k in data[0]), None)
+    return {int(d["step"]): float(d[key]) for d in data} if key else {}
 
 
 # --------------------------------------------------------------------------- uncertainty map

@@ -23,7 +23,7 @@ from typing import Any
 from pebl.errors import PeblError
 from pebl.experiments.grid import Grid, float_list, name_list, run_label, speed_label
 from pebl.experiments.minatar_criteria import write_criteria
-from pebl.experiments.stats import bootstrap_ci
+from pebl.experiments.stats import bootstrap_ci, steps_axis
 
 ALGOS = ("bc", "ddqn", "bcq", "cql_discrete", "pebl_ddqn")
 # Named variants a grid may add with --algos (plotted when their results exist).
@@ -481,6 +481,7 @@ def _value_curves(rows: list[dict], results: Path) -> None:
                 )  # one legend entry per algo
                 labelled.add(algo)
             ax.set(title=f"{game}, ε = {eps:g}", xlabel="gradient step")
+            steps_axis(ax)
             if j == 0:
                 ax.set_ylabel("Q on data actions")
             if curves.get((game, eps)):

@@ -1,9 +1,10 @@
 """Aggregation over seeds: mean and a percentile-bootstrap confidence interval, and how the
-result pages write them."""
+result pages and figures write them."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -38,3 +39,27 @@ def format_interval(v: Sequence[float] | None, digits: int = 2) -> str:
 def steps_text(steps: Sequence[int]) -> str:
     """Gradient-step counts as a heading writes them: ``75 000`` or ``15 000/75 000``."""
     return "/".join(f"{s:,}".replace(",", " ") for s in steps) or "?"
+
+
+def steps_axis(ax: Any) -> None:
+    """Label a matplotlib axis's x ticks of gradient steps in thousands (``10k``, ``1.5k``):
+    five-digit numbers run into each other on a panel a few inches wide."""
+    from matplotlib.ticker import FuncFormatter
+
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:g}k" if x else "0"))
+
+
+def seed_band(
+    ax: Any, curves: Sequence[Mapping[int, float | None]], color: str, label: str
+) -> None:
+    """One algorithm's curves over seeds (step -> value each) as one line, their mean at the
+    steps every seed has, in a band from the lowest to the highest seed (several seeds);
+    ``label`` gets the seed count; a missing value (None) is a gap."""
+    if not curves:
+        return
+    steps = sorted(set.intersection(*(set(c) for c in curves)))
+    values = np.array([[c[s] for s in steps] for c in curves], dtype=float)
+    n = len(curves)
+    ax.plot(steps, values.mean(0), color=color, label=f"{label} ({n} seed{'s' if n > 1 else ''})")
+    if n > 1:
+        ax.fill_between(steps, values.min(0), values.max(0), color=color, alpha=0.2, lw=0)
