@@ -25,6 +25,7 @@ from typing import Any
 from pebl.errors import PeblError
 from pebl.experiments.grid import TAG_PATTERN, Grid, name_list, run_label, speed_label
 from pebl.experiments.locomotion_criteria import task_and_kind, write_criteria
+from pebl.experiments.locomotion_experts import write_expert_curves
 from pebl.experiments.stats import bootstrap_ci, seed_band, steps_axis
 
 TASKS = ("halfcheetah", "hopper", "walker2d")
@@ -225,7 +226,8 @@ def aggregate(results: Path) -> dict:
     """``summary.json``, ``summary.md`` (beside Table 7.2 and the anchors), ``curves.png``;
     where PEBL SAC or ``pebl_sac_bc`` ran, ``pessimism.png`` and ``pessimism.md``; where
     ``pebl_sac_bc`` ran, its expert-data test ``criteria.md`` / ``criteria.json``
-    (``locomotion_criteria``)."""
+    (``locomotion_criteria``); and the learning curves of the SAC experts in
+    ``<results>/../experts/`` as ``experts/curves.png`` (``locomotion_experts``)."""
     from pebl.io import atomic_path, write_json
 
     rows = [json.loads(p.read_text()) for p in sorted((results / "runs").glob("*.json"))]
@@ -263,7 +265,9 @@ def aggregate(results: Path) -> dict:
         {task_and_kind(r): (r["dataset"].get("name"), r["config"].get("gamma")) for r in rows},
     )
     judged = write_criteria(rows, results)
-    return {"cells": len(summary), "runs": len(rows), "criteria": judged}
+    # the experts behind the data sets, beside them (``results/locomotion/experts/``)
+    drawn = write_expert_curves(results.parent / "experts")
+    return {"cells": len(summary), "runs": len(rows), "criteria": judged, "experts": bool(drawn)}
 
 
 def summary_table(summary: list[dict]) -> str:
