@@ -111,3 +111,63 @@ def test_plot_against_writes_the_selection_and_refuses_other_grids(tmp_path, cap
     nothing = str(tmp_path / "nothing")
     assert main(["plot", "minatar", "--results", str(ours), "--against", nothing]) == 2
     assert "no result files" in capsys.readouterr().err
+
+
+def test_untagged_runs_beside_the_candidates_are_not_candidates_and_block_nothing():
+    rows = [*candidates([10.0, 8.0, 9.0, 11.0]), result("pebl_ddqn", "breakout", 0.2, 1.0)]
+    rows.append(result("bc", "breakout", 0.2, 1.0, steps=15_000))
+    out = select(rows, grid(), GAMES)
+    assert list(out["candidates"]) == ["pebl_ddqn_support-cy0.01"]
+    assert out["candidates"]["pebl_ddqn_support-cy0.01"]["verdict"] == "accepted"
+
+
+@pytest.mark.parametrize("baseline", ["bc", "cql_discrete"])
+def test_a_baseline_whose_return_is_not_finite_is_left_out_and_named(baseline):
+    rows = grid()
+    for r in rows:
+        if r["algo"] == baseline and r["gradient_steps"] == 75_000:
+            r["return_mean"] = float("nan")
+    out = select(candidates([10.0] * 4), rows, GAMES)
+    best = "bcq" if baseline == "bc" else "bc"  # bc 10 > bcq 8 > cql 5 > ddqn 2
+    assert all(c["best_baseline"] == best and c["not_finite"] == [baseline] for c in out["cells"])
+    assert out["candidates"]["pebl_ddqn_support-cy0.01"]["verdict"] == "accepted"
+
+
+def test_a_best_return_of_zero_leaves_the_verdict_undecided():
+    rows = grid()
+    for r in rows:
+        if r["env"] == "minatar:breakout" and r["dataset"]["epsilon"] == 0.8:
+            r["return_mean"] = 0.0 if r["algo"] != "pebl_ddqn_support" else 1.0
+    verdict = select(candidates([10.0] * 4), rows, GAMES)["candidates"]["pebl_ddqn_support-cy0.01"]
+    assert verdict["verdict"] == "undecided" and "breakout ε = 0.8" in verdict["reasons"][0]
+
+
+def test_a_grid_run_on_another_data_set_counts_as_missing():
+    rows = grid()
+    ours = candidates([10.0] * 4)
+    for r in [*rows, *ours]:
+        r["dataset"]["name"] = f"{r['env']}_{r['dataset']['epsilon']}"
+    next(r for r in rows if r["algo"] == "bcq")["dataset"]["name"] = "elsewhere"
+    verdict = select(ours, rows, GAMES)["candidates"]["pebl_ddqn_support-cy0.01"]
+    assert verdict["verdict"] == "pending"
+    assert verdict["missing"] == ["bcq at breakout ε = 0.2 seed 0"]
+
+
+def test_a_result_without_the_fields_the_rule_reads_is_one_clear_error():
+    rows = candidates([10.0] * 4)
+    rows[1]["return_mean"] = None
+    with pytest.raises(PeblError, match="lacks a field the rule reads"):
+        select(rows, grid(), GAMES)
+
+
+def test_a_refused_selection_rewrites_no_table(tmp_path, capsys):
+    ours, theirs = tmp_path / "ours", tmp_path / "grid"
+    rows = candidates([10.0] * 4)
+    rows[0]["gradient_steps"] = 15_000  # two step counts: refused
+    for folder, group in ((ours, rows), (theirs, grid())):
+        (folder / "runs").mkdir(parents=True)
+        for i, row in enumerate(group):
+            (folder / "runs" / f"{i}.json").write_text(json.dumps(row))
+    assert main(["plot", "minatar", "--results", str(ours), "--against", str(theirs)]) == 2
+    assert "one step count" in capsys.readouterr().err
+    assert sorted(p.name for p in ours.iterdir()) == ["runs"]

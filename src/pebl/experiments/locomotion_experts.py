@@ -53,7 +53,7 @@ def write_expert_curves(experts: Path) -> Path | None:
         steps = np.array([h["step"] for h in points], dtype=float)
         mean = np.array([h["eval_return_mean"] for h in points], dtype=float)
         std = np.array([h.get("eval_return_std", 0.0) for h in points], dtype=float)
-        ax.plot(steps, mean, color="C0", lw=1.2, label="evaluation (10 episodes)")
+        ax.plot(steps, mean, color="C0", lw=1.2, label="deterministic evaluation (mean ± std)")
         ax.fill_between(steps, mean - std, mean + std, color="C0", alpha=0.2, lw=0)
         expert = _read(experts / task / "expert.json")
         if isinstance(expert, dict):

@@ -11,7 +11,10 @@ step count. A candidate is *accepted* when, over all those cells,
 2. its over-estimation of the ensemble mean at s0 is <= 0 in every cell;
 
 *rejected* when every cell has run and either fails; *pending* while a cell lacks the
-candidate, the improved PEBL or a baseline (each missing run is named).
+candidate, the improved PEBL or a baseline (each missing run is named; a grid run on another
+data set than the candidates' counts as missing). A baseline whose return is not finite is
+left out of the best and named; where the best return is <= 0 no ratio exists and the
+verdict is *undecided*.
 """
 
 from __future__ import annotations
@@ -29,14 +32,35 @@ from pebl.experiments.stats import steps_text
 Key = tuple[str, float, str, int]  # game, epsilon, label, seed
 
 
+def _checked(rows: Sequence[dict], where: str) -> list[dict]:
+    """``rows`` as they are, once each has the fields the rule reads; else a one-line
+    :class:`PeblError` naming the folder."""
+    for r in rows:
+        try:
+            str(r["env"]), float(r["dataset"]["epsilon"]), int(r["seed"]), run_label(r)
+            int(r["gradient_steps"]), float(r["return_mean"])
+        except (KeyError, TypeError, ValueError, AttributeError):
+            raise PeblError(
+                f"selection: a result file under {where} lacks a field the rule reads (env, "
+                "dataset.epsilon, seed, gradient_steps, return_mean) or has one of the wrong type"
+            ) from None
+    return list(rows)
+
+
 def _index(rows: Sequence[dict], steps: int | None = None) -> dict[Key, dict]:
     out = {}
     for r in rows:
         if steps is not None and int(r["gradient_steps"]) != steps:
             continue
-        game = r["env"].partition(":")[2]
+        game = str(r["env"]).partition(":")[2]
         out[(game, float(r["dataset"]["epsilon"]), run_label(r), int(r["seed"]))] = r
     return out
+
+
+def _data(result: dict) -> tuple[Any, Any, Any]:
+    """The data set a run trained on: its file name, size and data seed."""
+    d = result["dataset"]
+    return d.get("name"), d.get("size"), d.get("seed")
 
 
 def _overestimation(result: dict) -> float:
@@ -50,65 +74,107 @@ def _score(result: dict, best: float) -> dict[str, float]:
     return {"return": ret, "ratio": ratio, "overestimation": _overestimation(result)}
 
 
-def select(candidates: Sequence[dict], grid: Sequence[dict], games: Sequence[str]) -> dict:
+def select(
+    candidates: Sequence[dict],
+    grid: Sequence[dict],
+    games: Sequence[str],
+    sources: tuple[str, str] = ("the candidates' folder", "the grid's folder"),
+) -> dict:
     """The rule's verdict for each candidate label: ``{"steps", "cells", "candidates"}``;
     ``cells``: one entry per development cell and seed with the best baseline and each
-    learner's return, ratio and over-estimation; ``candidates``: label -> verdict."""
+    learner's return, ratio and over-estimation; ``candidates``: label -> verdict.
+
+    Only tagged runs of ``candidates`` are candidates. A grid run counts where it trained on
+    the candidates' data set (file name, size, data seed) at their step count; a baseline
+    whose return is not finite is left out and named. Where the best baseline's return is
+    <= 0 the ratio is undefined and the verdict *undecided* (MinAtar's returns are >= 0, so
+    only where every baseline scored 0)."""
+    candidates = [r for r in _checked(candidates, sources[0]) if r.get("tag")]
+    grid = _checked(grid, sources[1])
+    if not candidates:
+        raise PeblError(
+            f"selection: no tagged candidate runs (labels <algo>-<tag>) under {sources[0]}"
+        )
     steps_seen = {int(r["gradient_steps"]) for r in candidates}
     if len(steps_seen) != 1:
         raise PeblError(
             "selection: the candidates must share one step count, got "
-            + (", ".join(map(str, sorted(steps_seen))) or "no runs")
+            + ", ".join(map(str, sorted(steps_seen)))
         )
     steps = steps_seen.pop()
     ours, theirs = _index(candidates), _index(grid, steps)
-    labels = sorted({label for _, _, label, _ in ours if label not in (IMPROVED, *BASELINES)})
-    if not labels:
-        raise PeblError("selection: no tagged candidate runs (labels <algo>-<tag>) to judge")
+    labels = sorted({label for _, _, label, _ in ours})
     cells: list[dict[str, Any]] = []
     missing: dict[str, list[str]] = {label: [] for label in labels}
     for game in games:
         for eps in DEV_EPSILONS:
             for seed in DEV_SEEDS:
-                where = f"{game} ε = {eps:g} seed {seed}"
-                present = {
-                    b: theirs[(game, eps, b, seed)]
-                    for b in BASELINES
-                    if (game, eps, b, seed) in theirs
-                }
-                lacking = [b for b in BASELINES if b not in present]
-                if (game, eps, IMPROVED, seed) not in theirs:
-                    lacking.append(IMPROVED)
-                entry: dict[str, Any] = {"game": game, "epsilon": eps, "seed": seed}
-                if present:
-                    best = max(present, key=lambda b: float(present[b]["return_mean"]))
-                    entry["best_baseline"] = best
-                    entry["best_return"] = float(present[best]["return_mean"])
-                entry["lacking"] = lacking
-                entry["scores"] = {}
-                for label in [IMPROVED, *labels]:
-                    run = (theirs if label == IMPROVED else ours).get((game, eps, label, seed))
-                    if run is None:
-                        if label != IMPROVED:
-                            missing[label].append(f"{label} at {where}")
-                        continue
-                    if "best_return" in entry:
-                        entry["scores"][label] = _score(run, entry["best_return"])
-                for label in labels:
-                    missing[label] += [f"{b} at {where}" for b in lacking]
-                cells.append(entry)
+                cells.append(_cell(game, eps, seed, labels, ours, theirs, missing))
     verdicts = {label: _verdict(label, cells, missing[label]) for label in labels}
     return {"steps": steps, "cells": cells, "candidates": verdicts}
+
+
+def _cell(
+    game: str,
+    eps: float,
+    seed: int,
+    labels: list[str],
+    ours: dict[Key, dict],
+    theirs: dict[Key, dict],
+    missing: dict[str, list[str]],
+) -> dict[str, Any]:
+    """One development cell's entry; appends what it lacks to each label's ``missing``."""
+    where = f"{game} ε = {eps:g} seed {seed}"
+    data = {_data(r) for label in labels if (r := ours.get((game, eps, label, seed)))}
+    lacking, not_finite = [], []
+
+    def usable(label: str) -> dict | None:
+        run = theirs.get((game, eps, label, seed))
+        if run is None or (data and _data(run) not in data):
+            lacking.append(label)  # not run, or on another data set than the candidates'
+            return None
+        if label in BASELINES and not math.isfinite(float(run["return_mean"])):
+            not_finite.append(label)  # left out of the best, named
+            return None
+        return run
+
+    present = {b: run for b in BASELINES if (run := usable(b)) is not None}
+    improved = usable(IMPROVED)
+    entry: dict[str, Any] = {"game": game, "epsilon": eps, "seed": seed}
+    if present:
+        best = max(present, key=lambda b: float(present[b]["return_mean"]))
+        entry["best_baseline"] = best
+        entry["best_return"] = float(present[best]["return_mean"])
+    entry["lacking"], entry["not_finite"] = lacking, not_finite
+    entry["scores"] = {}
+    for label in [IMPROVED, *labels]:
+        run = improved if label == IMPROVED else ours.get((game, eps, label, seed))
+        if run is None:
+            if label != IMPROVED:
+                missing[label].append(f"{label} at {where}")
+            continue
+        if "best_return" in entry:
+            entry["scores"][label] = _score(run, entry["best_return"])
+    for label in labels:
+        missing[label] += [f"{b} at {where}" for b in entry["lacking"]]
+    return entry
 
 
 def _verdict(label: str, cells: list[dict], missing: list[str]) -> dict[str, Any]:
     if missing:
         return {"verdict": "pending", "missing": missing}
+    undefined = [c for c in cells if not c["best_return"] > 0]
+    if undefined:
+        where = "; ".join(f"{c['game']} ε = {c['epsilon']:g}" for c in undefined)
+        return {
+            "verdict": "undecided",
+            "reasons": [f"the best baseline's return is <= 0 at {where}: no ratio"],
+        }
     ours = [c["scores"][label] for c in cells]
     base = [c["scores"][IMPROVED] for c in cells]
     ratio = sum(s["ratio"] for s in ours) / len(ours)
     improved_ratio = sum(s["ratio"] for s in base) / len(base)
-    higher = ratio > improved_ratio  # False for a NaN
+    higher = ratio > improved_ratio  # False for a NaN (a return that is not finite)
     below = [s["overestimation"] <= 0.0 for s in ours]  # False for a missing estimate
     reasons = []
     if not higher:
@@ -148,6 +214,8 @@ def selection_markdown(result: dict, against: Path) -> str:
         best = f"{c['best_baseline']} {c['best_return']:.2f}" if "best_baseline" in c else "—"
         if c["lacking"]:
             best += f" (no {', '.join(c['lacking'])})"
+        if c["not_finite"]:
+            best += f" (left out, return not finite: {', '.join(c['not_finite'])})"
         row = [c["game"], f"{c['epsilon']:g}", str(c["seed"]), best]
         for label in [IMPROVED, *labels]:
             s = c["scores"].get(label)
@@ -161,6 +229,9 @@ def selection_markdown(result: dict, against: Path) -> str:
     for label, v in result["candidates"].items():
         if v["verdict"] == "pending":
             lines.append(f"- `{label}`: **pending**; not yet run: {'; '.join(v['missing'])}.")
+            continue
+        if v["verdict"] == "undecided":
+            lines.append(f"- `{label}`: **undecided**: {'; '.join(v['reasons'])}.")
             continue
         text = (
             f"- `{label}`: **{v['verdict']}**: mean ratio {v['mean_ratio']:.3f} against "
@@ -180,7 +251,7 @@ def write_selection(
     """``selection.json`` and ``selection.md`` in ``results``; returns label -> verdict."""
     from pebl.io import atomic_path, write_json
 
-    result = select(candidates, grid, games)
+    result = select(candidates, grid, games, (str(results), str(against)))
     write_json(results / "selection.json", result)
     with atomic_path(results / "selection.md") as tmp:
         tmp.write_text(selection_markdown(result, against))

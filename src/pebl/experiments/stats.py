@@ -42,8 +42,8 @@ def steps_text(steps: Sequence[int]) -> str:
 
 
 def steps_axis(ax: Any) -> None:
-    """Label a matplotlib axis's x ticks of gradient steps in thousands (``10k``, ``1.5k``):
-    five-digit numbers run into each other on a panel a few inches wide."""
+    """Label a matplotlib axis's x ticks of steps (gradient or environment) in thousands
+    (``10k``, ``1.5k``): five-digit numbers run into each other on a panel a few inches wide."""
     from matplotlib.ticker import FuncFormatter
 
     ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:g}k" if x else "0"))
