@@ -103,3 +103,29 @@ def test_a_running_training_job_shows_its_checkpoints_step(tmp_path, monkeypatch
     q.write_text(f"{tmp_path}/g.json :: {grid}\n")
     with try_lock(state / f"{parse_queue(q)[0].key}.lock"):
         assert "(step 0 of 400, ~0.0 h left one run after another)" in queue_status(q, state)
+
+
+def test_hours_left_sums_the_grid_jobs_and_counts_the_rest(tmp_path, monkeypatch, capsys):
+    from pebl.experiments import runner
+    from pebl.experiments.queue import hours_left
+
+    monkeypatch.chdir(tmp_path)  # no measured runs: the fallback rate
+    grid = "pebl experiment minatar --profile tiny --games breakout --algos bc,ddqn"
+    q = tmp_path / "q.txt"
+    q.write_text(
+        f"{tmp_path}/g.json :: {grid}\n"
+        f"{tmp_path}/d.json :: pebl make-data --env minatar:breakout --out d.hdf5\n"
+        f"{tmp_path}/e.json :: echo hi\n"
+    )
+    hours = 400 * runner.FALLBACK_SECONDS_PER_STEP / 3600
+    assert hours_left(q) == (
+        f"  left: ~{hours:.1f} job-hours in 1 grid jobs by their plan estimates; "
+        "not estimated: 1 make-data, 1 other"
+    )
+    (tmp_path / "g.json").touch()  # done: counts no more
+    assert "~0.0 job-hours in 0 grid jobs" in hours_left(q)
+    state = str(tmp_path / "state")
+    assert main(["queue", str(q), "--state", state, "--status", "--hours"]) == 0
+    assert "not estimated: 1 make-data, 1 other" in capsys.readouterr().out
+    assert main(["queue", str(q), "--state", state, "--hours"]) == 2
+    assert "--hours goes with --status" in capsys.readouterr().err

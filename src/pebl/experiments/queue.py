@@ -227,6 +227,32 @@ def queue_status(path: Path, state: Path, waiting_shown: int = 5) -> str:
     return "\n".join(lines)
 
 
+def hours_left(path: Path) -> str:
+    """One line: the hours the queue's unfinished grid jobs (``pebl experiment``) need by
+    their plan estimates (:func:`pebl.experiments.runner.estimate`, from the committed runs'
+    wall times, which were measured beside the other workers' jobs), and how many other
+    unfinished jobs that leaves unestimated, by command."""
+    from pebl.experiments.runner import command_progress
+
+    hours, grid_jobs = 0.0, 0
+    others: dict[str, int] = {}
+    for job in parse_queue(path):
+        if job.done():
+            continue
+        steps = command_progress(job.command)
+        if steps is not None and steps[2] is not None:
+            hours += steps[2]
+            grid_jobs += 1
+            continue
+        words = job.command.split()
+        name = words[1] if len(words) > 1 and words[0] == "pebl" else "other"
+        others[name] = others.get(name, 0) + 1
+    rest = ", ".join(f"{n} {name}" for name, n in sorted(others.items()))
+    return f"  left: ~{hours:.1f} job-hours in {grid_jobs} grid jobs by their plan estimates" + (
+        f"; not estimated: {rest}" if rest else ""
+    )
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("queue", help="queue file: one 'RESULT :: COMMAND' per line")
     p.add_argument("--state", default="runs/queue", help="where the workers' lock files live")
@@ -241,6 +267,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="print what is done, running and next, and run nothing",
     )
+    p.add_argument(
+        "--hours",
+        action="store_true",
+        help="with --status: also the job-hours the unfinished grid jobs need by their plan "
+        "estimates (reads every result file: some seconds)",
+    )
 
 
 def main(args: argparse.Namespace) -> int:
@@ -248,8 +280,12 @@ def main(args: argparse.Namespace) -> int:
     if state.exists() and not state.is_dir():
         raise PeblError(f"--state {state}: not a directory")
     parse_queue(Path(args.queue))  # a malformed queue is refused before any job
+    if args.hours and not args.status:
+        raise PeblError("--hours goes with --status")
     if args.status:
         print(queue_status(Path(args.queue), state))
+        if args.hours:
+            print(hours_left(Path(args.queue)))
         return 0
     failures = run_queue(Path(args.queue), Path(args.state), args.commit, args.once)
     print(f"[queue] nothing left to take ({failures} failed)", file=sys.stderr)
