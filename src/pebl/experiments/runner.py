@@ -181,6 +181,8 @@ class PlanEstimate:
     again: int
     hours: float
     assumed: list[str]
+    #: each run's :meth:`PlannedRun.finished` (True, False: re-evaluate, None: to train)
+    state: dict[PlannedRun, bool | None]
 
 
 def estimate(name: str, runs: Sequence[PlannedRun]) -> PlanEstimate:
@@ -188,9 +190,9 @@ def estimate(name: str, runs: Sequence[PlannedRun]) -> PlanEstimate:
     from pebl.provenance import cpu_model
 
     rates = seconds_per_step(name, cpu_model())
-    state = [run.finished() for run in runs]
-    left = [run for run, done in zip(runs, state, strict=True) if done is None]
-    again = sum(done is False for done in state)  # re-evaluated only: minutes, not counted
+    state = {run: run.finished() for run in runs}
+    left = [run for run in runs if state[run] is None]
+    again = sum(state[run] is False for run in runs)  # re-evaluated only: minutes, not counted
     started = {run: step for run in left if (step := run.started_step()) > 0}
     assumed, guessed = [], {}
     unrated = sorted({run.algo for run in left if run.algo not in rates})
@@ -208,10 +210,10 @@ def estimate(name: str, runs: Sequence[PlannedRun]) -> PlanEstimate:
             assumed.append(f"{algo} not run yet: {FALLBACK_SECONDS_PER_STEP} s a step assumed")
     rate = {**rates, **guessed}
     hours = sum(rate[run.algo] * (run.steps - started.get(run, 0)) for run in left) / 3600
-    return PlanEstimate(left, started, again, hours, assumed)
+    return PlanEstimate(left, started, again, hours, assumed, state)
 
 
-def describe_plan(name: str, runs: Sequence[PlannedRun]) -> str:
+def describe_plan(name: str, runs: Sequence[PlannedRun], plan: PlanEstimate | None = None) -> str:
     """One line: how many runs, how many are done, and the estimated time of the rest (from
     this CPU's runs where an algorithm has some; an algorithm this experiment never ran takes
     the rate of a measured one of its class (:func:`stand_in`), else its own rate in another
@@ -219,8 +221,9 @@ def describe_plan(name: str, runs: Sequence[PlannedRun]) -> str:
     A started run counts only the steps after its checkpoint's; a finished one with fewer
     final-evaluation episodes than asked, whose policy is at hand, is only re-evaluated
     (:func:`pebl.experiments.grid.reuse_result`) and counts no training time. A result file
-    the grid would refuse (another scale, not readable) is refused here, before any work."""
-    plan = estimate(name, runs)
+    the grid would refuse (another scale, not readable) is refused here, before any work.
+    ``plan``: :func:`estimate`'s of these runs, when already made."""
+    plan = estimate(name, runs) if plan is None else plan
     resumed = ""
     if plan.started:
         share = sum(plan.started.values()) / sum(run.steps for run in plan.started)
@@ -267,15 +270,16 @@ def command_progress(command: str) -> tuple[int, int, float | None] | None:
     return sum(plan.started.values()), sum(r.steps for r in plan.left), plan.hours
 
 
-def plan_rows(runs: Sequence[PlannedRun]) -> list[str]:
+def plan_rows(runs: Sequence[PlannedRun], plan: PlanEstimate | None = None) -> list[str]:
     """One line a run, in running order: its name (the result file's), algorithm, steps and
     state: done, to re-evaluate (more episodes, its policy at hand), started (the step of its
-    checkpoint) or to run (``pebl experiment --dry-run``)."""
+    checkpoint) or to run (``pebl experiment --dry-run``). ``plan``: :func:`estimate`'s of
+    these runs, whose states it reuses (else each is read afresh)."""
     rows = []
     for run in runs:
-        done = run.finished()
+        done = run.finished() if plan is None else plan.state[run]
         if done is None:
-            step = run.started_step()
+            step = run.started_step() if plan is None else plan.started.get(run, 0)
             state = f"started: step {step} of {run.steps}" if step else "to run"
         else:
             state = "done" if done else "to re-evaluate over more episodes"
@@ -291,9 +295,10 @@ def experiment_main(args: argparse.Namespace) -> int:
         args.profile = "thesis"
         args.results = str(results_dir(args.name, args.profile, args.results))
         planned = chosen.planned(args, chosen.profiles["thesis"])
-        print(f"the thesis protocol: {describe_plan(args.name, planned)}")
+        plan = estimate(args.name, planned)
+        print(f"the thesis protocol: {describe_plan(args.name, planned, plan)}")
         if args.dry_run:
-            print("\n".join(plan_rows(planned)))
+            print("\n".join(plan_rows(planned, plan)))
             return 0
         raise PeblError(
             f"no --profile given: choose one of {', '.join(chosen.profiles)} "
@@ -302,13 +307,14 @@ def experiment_main(args: argparse.Namespace) -> int:
     args.results = str(results_dir(args.name, args.profile, args.results))
     prof = chosen.profiles[args.profile]
     planned = chosen.planned(args, prof)
+    plan = estimate(args.name, planned)
     print(
         f"pebl experiment {args.name} --profile {args.profile}: "
-        f"{describe_plan(args.name, planned)}",
+        f"{describe_plan(args.name, planned, plan)}",
         flush=True,
     )
     if args.dry_run:
-        print("\n".join(plan_rows(planned)))
+        print("\n".join(plan_rows(planned, plan)))
         return 0
     failed = chosen.run(args, prof)
     if any(Path(args.results, "runs").glob("*.json")):
