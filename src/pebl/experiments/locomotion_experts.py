@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 from pebl.envs.scores import D4RL_V2_DATASET_RETURNS
 from pebl.experiments.stats import steps_axis
@@ -31,6 +32,15 @@ def expert_runs(experts: Path) -> list[str]:
     """The tasks with an expert run's learning curve under ``experts``, in table order."""
     present = {p.parent.name for p in experts.glob("*/history.json")}
     return [t for t in TASK_ORDER if t in present] + sorted(present - set(TASK_ORDER))
+
+
+def mark(
+    ax: Any, step: float, value: float, marker: str, size: float, color: str, what: str
+) -> None:
+    """One chosen policy on the curve, labelled with its return."""
+    ax.scatter(
+        [step], [value], marker=marker, s=size, color=color, zorder=3, label=f"{what}: {value:.0f}"
+    )
 
 
 def write_expert_curves(experts: Path) -> Path | None:
@@ -67,26 +77,10 @@ def write_expert_curves(experts: Path) -> Path | None:
             )
             chosen = expert.get("chosen") or {}
             if "step" in chosen:
-                ax.scatter(
-                    [chosen["step"]],
-                    [chosen["return_mean"]],
-                    marker="*",
-                    s=140,
-                    color="C3",
-                    zorder=3,
-                    label=f"expert: {chosen['return_mean']:.0f}",
-                )
+                mark(ax, chosen["step"], chosen["return_mean"], "*", 140, "C3", "expert")
         medium = _read(experts / task / "medium.json")
         if isinstance(medium, dict) and "step" in medium:
-            ax.scatter(
-                [medium["step"]],
-                [medium["eval_return_mean"]],
-                marker="D",
-                s=40,
-                color="C2",
-                zorder=3,
-                label=f"medium snapshot: {medium['eval_return_mean']:.0f}",
-            )
+            mark(ax, medium["step"], medium["eval_return_mean"], "D", 40, "C2", "medium snapshot")
         for kind, style in (("expert", "--"), ("medium", ":")):
             ref = D4RL_V2_DATASET_RETURNS.get(f"{task}-{kind}")
             if ref is not None:
