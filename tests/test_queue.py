@@ -119,13 +119,36 @@ def test_hours_left_sums_the_grid_jobs_and_counts_the_rest(tmp_path, monkeypatch
     )
     hours = 400 * runner.FALLBACK_SECONDS_PER_STEP / 3600
     assert hours_left(q) == (
-        f"  left: ~{hours:.1f} job-hours in 1 grid jobs by their plan estimates; "
+        f"  left: ~{hours:.1f} job-hours in 1 jobs by their estimates; "
         "not estimated: 1 make-data, 1 other"
     )
     (tmp_path / "g.json").touch()  # done: counts no more
-    assert "~0.0 job-hours in 0 grid jobs" in hours_left(q)
+    assert "~0.0 job-hours in 0 jobs" in hours_left(q)
     state = str(tmp_path / "state")
     assert main(["queue", str(q), "--state", state, "--status", "--hours"]) == 0
     assert "not estimated: 1 make-data, 1 other" in capsys.readouterr().out
     assert main(["queue", str(q), "--state", state, "--hours"]) == 2
     assert "--hours goes with --status" in capsys.readouterr().err
+
+
+def test_a_collector_run_is_estimated_from_its_own_or_its_siblings_wall_times(tmp_path):
+    import json
+
+    from pebl.experiments.runner import command_progress
+
+    ours, other = tmp_path / "experts" / "walker2d", tmp_path / "experts" / "hopper"
+    other.mkdir(parents=True)
+    # 2 s per step within one process; the resume at step 30 restarts the clock (not a rate)
+    history = [(10, 0.0), (20, 20.0), (30, 40.0), (40, 5.0), (50, 25.0)]
+    (other / "history.json").write_text(
+        json.dumps([{"step": s, "elapsed_s": e, "eval_return_mean": 0.0} for s, e in history])
+    )
+    expert = f"pebl train-expert --env mujoco:walker2d --steps 1000 --run-dir {ours}"
+    assert command_progress(expert) == (0, 1000, pytest.approx(1000 * 2.0 / 3600))  # a sibling's
+    ours.mkdir()
+    (ours / "history.json").write_text(
+        json.dumps([{"step": 10, "elapsed_s": 0.0}, {"step": 20, "elapsed_s": 10.0}])
+    )
+    assert command_progress(expert)[2] == pytest.approx(1000 * 1.0 / 3600)  # its own
+    (ours / "history.json").write_text('{"not": "a list"}')
+    assert command_progress(expert)[2] == pytest.approx(1000 * 2.0 / 3600)

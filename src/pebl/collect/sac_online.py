@@ -185,6 +185,43 @@ def load_actor(path: str | Path) -> tuple[SquashedGaussianActor, dict]:
 
 
 @torch.no_grad()
+def _history_rate(run_dir: Path) -> float | None:
+    try:
+        history = json.loads((run_dir / "history.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    if not isinstance(history, list):
+        return None
+    rates = []
+    for a, b in zip(history[:-1], history[1:], strict=True):
+        try:
+            dt = float(b["elapsed_s"]) - float(a["elapsed_s"])
+            ds = int(b["step"]) - int(a["step"])
+        except (KeyError, TypeError, ValueError):
+            continue
+        if dt > 0 and ds > 0:  # one process's consecutive evaluations (a resume restarts at 0)
+            rates.append(dt / ds)
+    return float(np.median(rates[-20:])) if rates else None
+
+
+def seconds_per_step(run_dir: str | Path) -> float | None:
+    """Wall seconds per environment step of a collector run (``pebl queue --status --hours``),
+    from its ``history.json``: the median over the last 20 pairs of consecutive evaluations one
+    process wrote (``elapsed_s`` counts from the process's start); for a run with no such
+    history yet, the median of the other runs' beside it (the other tasks' experts); None
+    where none has one."""
+    run_dir = Path(run_dir)
+    own = _history_rate(run_dir)
+    if own is not None:
+        return own
+    others = [
+        rate
+        for path in sorted(run_dir.parent.glob("*/history.json"))
+        if path.parent != run_dir and (rate := _history_rate(path.parent)) is not None
+    ]
+    return float(np.median(others)) if others else None
+
+
 def evaluate_policy(actor, task: str, episodes: int, seed: int) -> list[float]:
     """Undiscounted returns of the deterministic policy ``tanh(mean)``, one env, in sequence;
     episode i reset with ``seed + i``."""

@@ -228,13 +228,14 @@ def queue_status(path: Path, state: Path, waiting_shown: int = 5) -> str:
 
 
 def hours_left(path: Path) -> str:
-    """One line: the hours the queue's unfinished grid jobs (``pebl experiment``) need by
-    their plan estimates (:func:`pebl.experiments.runner.estimate`, from the committed runs'
-    wall times, which were measured beside the other workers' jobs), and how many other
-    unfinished jobs that leaves unestimated, by command."""
+    """One line: the hours the queue's unfinished jobs need where
+    :func:`pebl.experiments.runner.command_progress` estimates them (grid jobs by their plan
+    estimates, from the committed runs' wall times, measured beside the other workers' jobs;
+    SAC collector runs by their logged wall times), and how many other unfinished jobs that
+    leaves unestimated, by command."""
     from pebl.experiments.runner import command_progress
 
-    hours, grid_jobs = 0.0, 0
+    hours, estimated = 0.0, 0
     others: dict[str, int] = {}
     for job in parse_queue(path):
         if job.done():
@@ -242,13 +243,13 @@ def hours_left(path: Path) -> str:
         steps = command_progress(job.command)
         if steps is not None and steps[2] is not None:
             hours += steps[2]
-            grid_jobs += 1
+            estimated += 1
             continue
         words = job.command.split()
         name = words[1] if len(words) > 1 and words[0] == "pebl" else "other"
         others[name] = others.get(name, 0) + 1
     rest = ", ".join(f"{n} {name}" for name, n in sorted(others.items()))
-    return f"  left: ~{hours:.1f} job-hours in {grid_jobs} grid jobs by their plan estimates" + (
+    return f"  left: ~{hours:.1f} job-hours in {estimated} jobs by their estimates" + (
         f"; not estimated: {rest}" if rest else ""
     )
 

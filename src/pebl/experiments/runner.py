@@ -242,8 +242,9 @@ def describe_plan(name: str, runs: Sequence[PlannedRun], plan: PlanEstimate | No
 def command_progress(command: str) -> tuple[int, int, float | None] | None:
     """(steps trained, steps in all, estimated hours left or None) of the unfinished runs a
     ``pebl experiment``, ``pebl train`` or ``pebl train-expert`` command line would train, from
-    their checkpoints (``pebl queue --status``; hours for grids only, by :func:`estimate`);
-    None for another command or one that does not parse."""
+    their checkpoints (``pebl queue --status``; hours for grids by :func:`estimate`, for the
+    SAC collector from its own or its sibling runs' logged wall times, else None); None for
+    another command or one that does not parse."""
     import shlex
 
     from pebl.cli import build_parser
@@ -259,7 +260,14 @@ def command_progress(command: str) -> tuple[int, int, float | None] | None:
             return min(checkpoint_step(args.run_dir), args.steps), args.steps, None
         if args.command == "train-expert":  # the SAC collector's state.pt, the DQN expert's
             name = "state.pt" if args.env else "checkpoint.pt"
-            return min(checkpoint_step(args.run_dir, name), args.steps), args.steps, None
+            done = min(checkpoint_step(args.run_dir, name), args.steps)
+            rate = None
+            if args.env:  # the SAC collector logs its wall time; the DQN expert does not
+                from pebl.collect.sac_online import seconds_per_step as collector_rate
+
+                rate = collector_rate(args.run_dir)
+            hours = None if rate is None else (args.steps - done) * rate / 3600
+            return done, args.steps, hours
         chosen = grid(args.name)
         if args.profile is None:
             return None
