@@ -184,7 +184,6 @@ def load_actor(path: str | Path) -> tuple[SquashedGaussianActor, dict]:
     return actor.eval(), json.loads(blob["meta_json"])
 
 
-@torch.no_grad()
 def _history_rate(run_dir: Path) -> float | None:
     try:
         history = json.loads((run_dir / "history.json").read_text())
@@ -222,6 +221,7 @@ def seconds_per_step(run_dir: str | Path) -> float | None:
     return float(np.median(others)) if others else None
 
 
+@torch.no_grad()
 def evaluate_policy(actor, task: str, episodes: int, seed: int) -> list[float]:
     """Undiscounted returns of the deterministic policy ``tanh(mean)``, one env, in sequence;
     episode i reset with ``seed + i``."""
