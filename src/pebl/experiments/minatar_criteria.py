@@ -48,7 +48,8 @@ def _by_label(rows: Iterable[dict]) -> dict[tuple[str, float, str], dict[int, di
     return out
 
 
-def _overestimation(result: dict) -> float:
+def overestimation(result: dict) -> float:
+    """A result's over-estimation of the ensemble mean at s0 (NaN where none is recorded)."""
     over = result.get("overestimation") or {}
     value = over.get("mean")
     return float("nan") if value is None else float(value)
@@ -86,7 +87,7 @@ def judge_cell(
     best = max(present, key=lambda b: base[b][0])
     best_mean, best_low, best_high = base[best]
     ret, low, high = bootstrap_ci(returns(improved))
-    over = bootstrap_ci([_overestimation(runs[improved][s]) for s in seeds_used])
+    over = bootstrap_ci([overestimation(runs[improved][s]) for s in seeds_used])
     not_finite = sorted(
         {b for b in baselines for s in seeds_used if s in runs.get(b, {}) and not finite(b, s)}
     )
@@ -122,7 +123,7 @@ def judge_cell(
             float(thesis[s]["return_mean"]) for s in seeds_used
         ) / len(seeds_used)
         entry["thesis_pebl_overestimation"] = sum(
-            _overestimation(thesis[s]) for s in seeds_used
+            overestimation(thesis[s]) for s in seeds_used
         ) / len(seeds_used)
     return entry
 

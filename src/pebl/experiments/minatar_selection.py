@@ -26,7 +26,13 @@ from typing import Any
 
 from pebl.errors import PeblError
 from pebl.experiments.grid import run_label
-from pebl.experiments.minatar_criteria import BASELINES, DEV_EPSILONS, DEV_SEEDS, IMPROVED
+from pebl.experiments.minatar_criteria import (
+    BASELINES,
+    DEV_EPSILONS,
+    DEV_SEEDS,
+    IMPROVED,
+    overestimation,
+)
 from pebl.experiments.stats import steps_text
 
 Key = tuple[str, float, str, int]  # game, epsilon, label, seed
@@ -63,15 +69,10 @@ def _data(result: dict) -> tuple[Any, Any, Any]:
     return d.get("name"), d.get("size"), d.get("seed")
 
 
-def _overestimation(result: dict) -> float:
-    value = (result.get("overestimation") or {}).get("mean")
-    return float("nan") if value is None else float(value)
-
-
 def _score(result: dict, best: float) -> dict[str, float]:
     ret = float(result["return_mean"])
     ratio = ret / best if best > 0 else float("nan")
-    return {"return": ret, "ratio": ratio, "overestimation": _overestimation(result)}
+    return {"return": ret, "ratio": ratio, "overestimation": overestimation(result)}
 
 
 def select(
