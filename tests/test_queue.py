@@ -152,3 +152,30 @@ def test_a_collector_run_is_estimated_from_its_own_or_its_siblings_wall_times(tm
     assert command_progress(expert)[2] == pytest.approx(1000 * 1.0 / 3600)  # its own
     (ours / "history.json").write_text('{"not": "a list"}')
     assert command_progress(expert)[2] == pytest.approx(1000 * 2.0 / 3600)
+
+
+def test_commit_leaves_out_what_git_ignores(tmp_path, monkeypatch):
+    """A finished job's listed results are committed, except those git ignores (a data set
+    under data/ is regenerated, never committed); a job whose only result is ignored commits
+    nothing and is not a failure."""
+    import subprocess
+
+    from pebl.experiments.queue import commit
+
+    def git(*args):
+        return subprocess.run(["git", *args], cwd=tmp_path, capture_output=True, text=True)
+
+    git("init", "-q")
+    git("config", "user.email", "t@example.com")
+    git("config", "user.name", "t")
+    (tmp_path / ".gitignore").write_text("/data\n")
+    (tmp_path / "data").mkdir()
+    (tmp_path / "data" / "d.hdf5").write_bytes(b"x" * 10)
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "r.json").write_text("{}")
+    monkeypatch.chdir(tmp_path)
+    assert commit((Path("results/r.json"), Path("data/d.hdf5")), "result: r")
+    assert git("ls-files").stdout.split() == ["results/r.json"]
+    assert commit((Path("data/d.hdf5"),), "result: d")
+    assert git("ls-files").stdout.split() == ["results/r.json"]
+    assert git("rev-list", "--count", "HEAD").stdout.strip() == "1"

@@ -7,7 +7,8 @@ alone. Each worker takes the first job that is neither done nor held by another 
 exclusive ``fcntl`` lock on ``<state>/<job hash>.lock``, released by the kernel when a worker
 dies, so a killed worker never blocks its job), runs it through ``bash -c`` and, with
 ``--commit``, commits the job's ``RESULT`` (and any further paths it lists after ``RESULT``,
-comma-separated) to git at once. The commands themselves resume killed runs (every pebl
+comma-separated; paths git ignores, such as a data set under ``data/``, excepted) to git at
+once. The commands themselves resume killed runs (every pebl
 training and grid command does), so a job interrupted in one run of the queue continues in the next.
 
 ``--status`` prints what is done, running and next without running or locking anything.
@@ -91,12 +92,21 @@ def try_lock(path: Path) -> Iterator[bool]:
         os.close(fd)
 
 
+def ignored_by_git(path: Path) -> bool:
+    """Whether git ignores ``path`` (``.gitignore``: run data such as ``data/``, ``runs/``)."""
+    return subprocess.run(["git", "check-ignore", "-q", "--", str(path)]).returncode == 0
+
+
 def commit(paths: tuple[Path, ...], message: str, attempts: int = 20) -> bool:
     """``git add`` + ``git commit`` of ``paths`` only (other staged work stays staged);
-    retried while another git process holds the index lock."""
-    existing = [str(p) for p in paths if p.exists()]
+    retried while another git process holds the index lock. Paths git ignores are left out
+    (a job whose result is a data set under ``data/`` marks itself done locally; the data set
+    is regenerated, never committed), and so are ignored files inside a listed folder."""
+    existing = [str(p) for p in paths if p.exists() and not ignored_by_git(p)]
+    if not existing:
+        return True
     for _ in range(attempts):
-        add = subprocess.run(["git", "add", "-f", "--", *existing], capture_output=True)
+        add = subprocess.run(["git", "add", "--", *existing], capture_output=True)
         if add.returncode == 0:
             done = subprocess.run(
                 ["git", "commit", "-q", "-m", message, "--", *existing], capture_output=True
