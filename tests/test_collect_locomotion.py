@@ -29,22 +29,30 @@ TINY = OnlineSACConfig(
 )
 
 
-def test_killed_run_resumes_bit_for_bit(tmp_path, monkeypatch):
-    straight = train_online_sac(TINY, tmp_path / "a", progress=False)
+TINY_WIDE = OnlineSACConfig(**{**TINY.__dict__, "snapshot_window": (0.0, 1.0)})
 
+
+def _kill_at_evaluation(cfg, run, monkeypatch, step):
+    """Run ``cfg`` in ``run`` and kill it at its evaluation of ``step``, as a SIGKILL would:
+    the work since its last checkpoint (the first episode end from the previous checkpoint
+    step on) is lost and redone on resume; returns the checkpoint's step."""
     real_evaluate = sac_online.evaluate_policy
 
-    def die_at_step_600(actor, task, episodes, seed):
-        # after the first checkpoint (the first episode end from step 300) and the metrics
-        # rows logged since, as a SIGKILL would: that work is lost and redone on resume
-        if seed == 1_000_000 + 600:
+    def die(actor, task, episodes, seed):
+        if seed == 1_000_000 + step:
             raise KeyboardInterrupt
         return real_evaluate(actor, task, episodes, seed=seed)
 
-    monkeypatch.setattr(sac_online, "evaluate_policy", die_at_step_600)
+    monkeypatch.setattr(sac_online, "evaluate_policy", die)
     with pytest.raises(KeyboardInterrupt):
-        train_online_sac(TINY, tmp_path / "b", progress=False)
+        train_online_sac(cfg, run, progress=False)
     monkeypatch.setattr(sac_online, "evaluate_policy", real_evaluate)
+    return int(load_torch(run / "state.pt")["step"])
+
+
+def test_killed_run_resumes_bit_for_bit(tmp_path, monkeypatch):
+    straight = train_online_sac(TINY, tmp_path / "a", progress=False)
+    _kill_at_evaluation(TINY, tmp_path / "b", monkeypatch, 600)
     partial = load_torch(tmp_path / "b" / "state.pt")
     assert 300 <= int(partial["step"]) < 600
     logged = (tmp_path / "b" / "metrics.csv").read_text().splitlines()[1:]
@@ -420,24 +428,11 @@ def test_medium_replay_regenerates_from_the_committed_log_prefix(tmp_path):
 
 
 def _killed_late(tmp_path, monkeypatch, run):
-    """A TINY run killed at its last evaluation (step 900): its checkpoint is at the first
+    """A TINY run killed at its last evaluation (step 900), its checkpoint at the first
     episode end from step 600 on; then its action log is lost, as with the machine."""
-    real_evaluate = sac_online.evaluate_policy
-
-    def die_at_step_900(actor, task, episodes, seed):
-        if seed == 1_000_000 + 900:
-            raise KeyboardInterrupt
-        return real_evaluate(actor, task, episodes, seed=seed)
-
-    monkeypatch.setattr(sac_online, "evaluate_policy", die_at_step_900)
-    with pytest.raises(KeyboardInterrupt):
-        train_online_sac(TINY_WIDE, run, progress=False)
-    monkeypatch.setattr(sac_online, "evaluate_policy", real_evaluate)
+    step = _kill_at_evaluation(TINY_WIDE, run, monkeypatch, 900)
     (run / "trajectory.npz").unlink()
-    return int(load_torch(run / "state.pt")["step"])
-
-
-TINY_WIDE = OnlineSACConfig(**{**TINY.__dict__, "snapshot_window": (0.0, 1.0)})
+    return step
 
 
 def test_a_run_without_its_action_log_ends_at_its_checkpoint(tmp_path, monkeypatch):
