@@ -2,7 +2,7 @@
 
 import json
 
-from pebl.experiments.locomotion_experts import expert_runs, write_expert_curves
+from pebl.experiments.locomotion_experts import expert_runs, panel_title, write_expert_curves
 
 
 def test_the_figure_draws_every_task_with_a_curve_and_nothing_without(tmp_path):
@@ -25,3 +25,10 @@ def test_the_figure_draws_every_task_with_a_curve_and_nothing_without(tmp_path):
     assert expert_runs(tmp_path) == ["hopper", "halfcheetah"]
     out = write_expert_curves(tmp_path)
     assert out == tmp_path / "curves.png" and out.stat().st_size > 0
+
+
+def test_a_run_ended_early_says_so_in_its_panel_title():
+    ended = {"ended_at_step": 900_000, "planned_steps": 1_000_000}
+    assert panel_title("halfcheetah", ended) == "halfcheetah (ended at 900k of 1000k steps)"
+    assert panel_title("hopper", {"ended_at_step": 10, "planned_steps": 10}) == "hopper"
+    assert panel_title("hopper", {}) == panel_title("hopper", None) == "hopper"

@@ -3,7 +3,8 @@
 One panel per task whose expert run directory (``pebl train-expert --env mujoco:<task>``)
 holds a ``history.json``: the deterministic evaluation return during training (10 episodes
 every 10 000 environment steps, ± their standard deviation), the expert-selection
-evaluations (50 episodes each) with the chosen expert, the medium snapshot, and the mean
+evaluations (50 episodes each) with the chosen expert (the title says where a run ended
+early: ``--end-at-checkpoint``), the medium snapshot, and the mean
 episode return of D4RL's own -v2 expert and medium files for comparison (their data are
 collected with the stochastic policy, the curve with the deterministic one).
 """
@@ -41,6 +42,16 @@ def mark(
     ax.scatter(
         [step], [value], marker=marker, s=size, color=color, zorder=3, label=f"{what}: {value:.0f}"
     )
+
+
+def panel_title(task: str, expert: object) -> str:
+    """The task, and where its run ended if it ended before its planned steps
+    (``expert.json``'s ``ended_at_step`` and ``planned_steps``)."""
+    if isinstance(expert, dict):
+        ended, planned = expert.get("ended_at_step"), expert.get("planned_steps")
+        if isinstance(ended, int) and isinstance(planned, int) and ended < planned:
+            return f"{task} (ended at {ended // 1000}k of {planned // 1000}k steps)"
+    return task
 
 
 def write_expert_curves(experts: Path) -> Path | None:
@@ -87,7 +98,7 @@ def write_expert_curves(experts: Path) -> Path | None:
                 ax.axhline(
                     ref, color="grey", lw=0.9, ls=style, label=f"D4RL {kind} data: {ref:.0f}"
                 )
-        ax.set(title=task, xlabel="environment steps", ylabel="episode return")
+        ax.set(title=panel_title(task, expert), xlabel="environment steps", ylabel="episode return")
         steps_axis(ax)
         # below the panel: the hopper curve fills every corner of its own
         ax.legend(fontsize=6.5, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=2)
