@@ -32,3 +32,5 @@ def test_a_run_ended_early_says_so_in_its_panel_title():
     assert panel_title("halfcheetah", ended) == "halfcheetah (ended at 900k of 1000k steps)"
     assert panel_title("hopper", {"ended_at_step": 10, "planned_steps": 10}) == "hopper"
     assert panel_title("hopper", {}) == panel_title("hopper", None) == "hopper"
+    assert panel_title("walker2d", None, 10_000.0) == "walker2d (running: 10k steps)"
+    assert panel_title("walker2d", {}, 10_000.0) == "walker2d"  # an expert chosen: finished

@@ -44,13 +44,17 @@ def mark(
     )
 
 
-def panel_title(task: str, expert: object) -> str:
+def panel_title(task: str, expert: object, last_step: float | None = None) -> str:
     """The task, and where its run ended if it ended before its planned steps
-    (``expert.json``'s ``ended_at_step`` and ``planned_steps``)."""
+    (``expert.json``'s ``ended_at_step`` and ``planned_steps``), or, for a run without an
+    expert yet, that it is running and its last evaluation's step."""
     if isinstance(expert, dict):
         ended, planned = expert.get("ended_at_step"), expert.get("planned_steps")
         if isinstance(ended, int) and isinstance(planned, int) and ended < planned:
             return f"{task} (ended at {ended // 1000}k of {planned // 1000}k steps)"
+        return task
+    if last_step is not None:
+        return f"{task} (running: {int(last_step) // 1000}k steps)"
     return task
 
 
@@ -74,7 +78,15 @@ def write_expert_curves(experts: Path) -> Path | None:
         steps = np.array([h["step"] for h in points], dtype=float)
         mean = np.array([h["eval_return_mean"] for h in points], dtype=float)
         std = np.array([h.get("eval_return_std", 0.0) for h in points], dtype=float)
-        ax.plot(steps, mean, color="C0", lw=1.2, label="deterministic evaluation (mean ± std)")
+        ax.plot(
+            steps,
+            mean,
+            color="C0",
+            lw=1.2,
+            marker="o" if len(steps) < 20 else None,  # a young run's few points stay visible
+            ms=3,
+            label="deterministic evaluation (mean ± std)",
+        )
         ax.fill_between(steps, mean - std, mean + std, color="C0", alpha=0.2, lw=0)
         expert = _read(experts / task / "expert.json")
         if isinstance(expert, dict):
@@ -98,7 +110,10 @@ def write_expert_curves(experts: Path) -> Path | None:
                 ax.axhline(
                     ref, color="grey", lw=0.9, ls=style, label=f"D4RL {kind} data: {ref:.0f}"
                 )
-        ax.set(title=panel_title(task, expert), xlabel="environment steps", ylabel="episode return")
+        last = float(steps[-1]) if len(steps) else None
+        ax.set(title=panel_title(task, expert, last), xlabel="environment steps")
+        ax.set(ylabel="episode return")
+        ax.set_xlim(left=0)
         steps_axis(ax)
         # below the panel: the hopper curve fills every corner of its own
         ax.legend(fontsize=6.5, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=2)
