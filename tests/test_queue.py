@@ -179,3 +179,9 @@ def test_commit_leaves_out_what_git_ignores(tmp_path, monkeypatch):
     assert commit((Path("data/d.hdf5"),), "result: d")
     assert git("ls-files").stdout.split() == ["results/r.json"]
     assert git("rev-list", "--count", "HEAD").stdout.strip() == "1"
+    # data/ as a symbolic link out of the work tree: git sees no path past it
+    (tmp_path / "data").rename(tmp_path / "elsewhere")
+    (tmp_path / "data").symlink_to(tmp_path / "elsewhere")
+    (tmp_path / "results" / "s.json").write_text("{}")
+    assert commit((Path("results/s.json"), Path("data/d.hdf5")), "result: s")
+    assert git("ls-files").stdout.split() == ["results/r.json", "results/s.json"]

@@ -414,6 +414,9 @@ def train_online_sac(
     history: list[dict] = []
     episode_returns: list[float] = []
 
+    if state_path.exists() and (run_dir / "expert.pt").exists():
+        read_state(run_dir, config_json, cfg.total_steps)  # the same run, or an error
+        return run_dir / "expert.pt"  # finished, or ended at its checkpoint
     if state_path.exists():
         saved = read_checkpoint(run_dir, config_json, cfg.total_steps, act_dim)
         step, seeds = saved.step, saved.seeds
@@ -581,9 +584,16 @@ def end_at_checkpoint(
     try:
         algo.load_state_dict(ck["algo"])
     except (KeyError, RuntimeError, TypeError, ValueError) as exc:
-        first = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else ""
-        raise PeblError(f"{run_dir / 'state.pt'}: networks do not fit ({first})") from None
+        why = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else ""
+        raise PeblError(f"{run_dir / 'state.pt'}: networks do not fit ({why})") from None
     step, history = ck["step"], ck["history"]
+    first = int(CANDIDATES_FROM * cfg.total_steps)
+    if step < first:
+        raise PeblError(
+            f"{run_dir}: its checkpoint (step {step}) is before the expert's candidates "
+            f"(from step {first} of {cfg.total_steps}); it cannot end there"
+        )
+    TrainingLog(run_dir, step, tensorboard=False).close()  # metrics.csv cut back to the end
     save_policy(
         run_dir / "final.pt",
         algo.actor.state_dict(),
@@ -745,9 +755,12 @@ def write_medium_replay_log(
         raise PeblError(f"{run_dir / 'medium.json'}: no medium snapshot step ({exc})") from None
     state = load_torch(run_dir / "state.pt")
     returns = _json_list(state, "episode_returns_json", run_dir / "state.pt")
+    out = run_dir / "medium_replay.npz"
     if (run_dir / "trajectory.npz").is_file():
         with np.load(run_dir / "trajectory.npz", allow_pickle=False) as log:
             actions, seeds = log["actions"], log["seeds"]
+    elif out.is_file() and _logged_steps(out) == medium_step:
+        return out  # regenerated before (a run killed after writing it)
     elif recover is not None:
         actions, seeds = recover_action_prefix(
             run_dir, recover, medium_step, returns, speed=speed, progress=progress
@@ -756,7 +769,6 @@ def write_medium_replay_log(
         raise PeblError(f"{run_dir / 'trajectory.npz'}: missing (the run's action log)")
     if len(actions) < medium_step:
         raise PeblError(f"{run_dir}: the action log ends before the medium step {medium_step}")
-    out = run_dir / "medium_replay.npz"
     with atomic_path(out) as tmp, tmp.open("wb") as f:
         np.savez_compressed(
             f,
@@ -769,6 +781,15 @@ def write_medium_replay_log(
 
         shutil.rmtree(run_dir / "recovery", ignore_errors=True)  # its log is now saved
     return out
+
+
+def _logged_steps(path: Path) -> int | None:
+    """The number of actions in an action log, or None where it is not readable."""
+    try:
+        with np.load(path, allow_pickle=False) as log:
+            return len(log["actions"])
+    except (KeyError, OSError, ValueError, EOFError):
+        return None
 
 
 def recover_action_prefix(
@@ -786,7 +807,9 @@ def recover_action_prefix(
     deterministic on one machine and software stack, and nothing before step ``until``
     depends on the planned length, so the rerun takes the same actions; that is checked, not
     assumed: every episode it completes must score exactly the return the run logged, or the
-    recovery is refused (another machine, build or setting)."""
+    recovery is refused (another machine, build or setting), and so is a rerun whose actor at
+    ``until`` differs from ``medium.pt`` (the snapshot of that step); a refused rerun's folder
+    is removed."""
     from dataclasses import replace
 
     prefix = replace(cfg, total_steps=until)
@@ -795,13 +818,29 @@ def recover_action_prefix(
     _, act_dim = locomotion_dims(make_locomotion(cfg.task))
     rerun = read_checkpoint(scratch, json.dumps(asdict(prefix), sort_keys=True), until, act_dim)
     got = rerun.episode_returns
+    problem = None
     if len(got) > len(logged_returns):
-        raise PeblError(f"{run_dir}: the rerun completes more episodes than the run logged")
+        problem = "completes more episodes than the run logged"
     for i, (a, b) in enumerate(zip(got, logged_returns, strict=False)):
-        if a != b:
-            raise PeblError(
-                f"{run_dir}: rerunning its first {until} steps here scores episode {i} "
-                f"{a!r}, the run logged {b!r}: another machine, build or setting; the action "
-                "log cannot be recovered here"
-            )
+        if problem is None and a != b:
+            problem = f"scores episode {i} {a!r}, the run logged {b!r}"
+    medium = run_dir / "medium.pt"
+    if problem is None and medium.is_file():  # the rerun's last actor is the snapshot's
+        mine, _ = load_actor(scratch / "final.pt")
+        theirs, _ = load_actor(medium)
+        same = all(
+            torch.equal(a, b)
+            for a, b in zip(mine.state_dict().values(), theirs.state_dict().values(), strict=True)
+        )
+        if not same:
+            problem = f"ends at step {until} with another actor than medium.pt"
+    if problem is not None:
+        import shutil
+
+        shutil.rmtree(scratch, ignore_errors=True)  # so that a retry starts afresh
+        raise PeblError(
+            f"{run_dir}: rerunning its first {until} steps here {problem}: another machine, "
+            "build or setting (--compile as the run had?); the action log cannot be "
+            "recovered here"
+        )
     return rerun.actions, np.asarray(rerun.seeds, dtype=np.int64)

@@ -93,8 +93,17 @@ def try_lock(path: Path) -> Iterator[bool]:
 
 
 def ignored_by_git(path: Path) -> bool:
-    """Whether git ignores ``path`` (``.gitignore``: run data such as ``data/``, ``runs/``)."""
-    return subprocess.run(["git", "check-ignore", "-q", "--", str(path)]).returncode == 0
+    """Whether git ignores ``path`` (``.gitignore``: run data such as ``data/``, ``runs/``).
+    Git looks at no path past a symbolic link (``data`` may link out of the work tree), so
+    the first linked folder on the way is what is asked about; a path git cannot answer for
+    counts as ignored (it could not be added either)."""
+    probe = Path(path)
+    for ancestor in reversed(probe.parents[:-1]):  # from the top, the path itself excluded
+        if ancestor.is_symlink():
+            probe = ancestor
+            break
+    asked = subprocess.run(["git", "check-ignore", "-q", "--", str(probe)], capture_output=True)
+    return asked.returncode != 1
 
 
 def commit(paths: tuple[Path, ...], message: str, attempts: int = 20) -> bool:
