@@ -106,6 +106,10 @@ class OnlineSACConfig:
         if not 0 < self.gamma <= 1 or not 0 < self.tau <= 1:
             raise PeblError("gamma and tau must be in (0, 1]")
 
+    def to_json(self) -> str:
+        """The configuration a checkpoint stores and a resume compares."""
+        return json.dumps(asdict(self), sort_keys=True)
+
     def sac_config(self) -> SACConfig:
         return SACConfig(
             hidden=self.hidden,
@@ -392,7 +396,7 @@ def train_online_sac(
     cfg.validate()
     run_dir = Path(run_dir)
     state_path, log_path = run_dir / "state.pt", run_dir / "trajectory.npz"
-    config_json = json.dumps(asdict(cfg), sort_keys=True)
+    config_json = cfg.to_json()
     env = make_locomotion(cfg.task)
     obs_dim, act_dim = locomotion_dims(env)
     references = reference_returns(f"mujoco:{cfg.task}")
@@ -561,6 +565,15 @@ def train_online_sac(
     return select_expert(run_dir, cfg, progress=progress, speed=speed)
 
 
+def _task_dims(task: str) -> tuple[int, int]:
+    """Observation and action dimensions of a locomotion task (its environment closed)."""
+    env = make_locomotion(task)
+    try:
+        return locomotion_dims(env)
+    finally:
+        env.close()
+
+
 def end_at_checkpoint(
     cfg: OnlineSACConfig,
     run_dir: str | Path,
@@ -577,9 +590,9 @@ def end_at_checkpoint(
     run_dir = Path(run_dir)
     if (run_dir / "expert.pt").exists():
         return run_dir / "expert.pt"  # ended (or finished) before
-    config_json = json.dumps(asdict(cfg), sort_keys=True)
+    config_json = cfg.to_json()
     ck = read_state(run_dir, config_json, cfg.total_steps)
-    obs_dim, act_dim = locomotion_dims(make_locomotion(cfg.task))
+    obs_dim, act_dim = _task_dims(cfg.task)
     algo = SAC((obs_dim,), act_dim, cfg.sac_config())
     try:
         algo.load_state_dict(ck["algo"])
@@ -815,8 +828,8 @@ def recover_action_prefix(
     prefix = replace(cfg, total_steps=until)
     scratch = run_dir / "recovery"
     train_online_sac(prefix, scratch, progress=progress, speed=speed, choose_expert=False)
-    _, act_dim = locomotion_dims(make_locomotion(cfg.task))
-    rerun = read_checkpoint(scratch, json.dumps(asdict(prefix), sort_keys=True), until, act_dim)
+    _, act_dim = _task_dims(cfg.task)
+    rerun = read_checkpoint(scratch, prefix.to_json(), until, act_dim)
     got = rerun.episode_returns
     problem = None
     if len(got) > len(logged_returns):
