@@ -207,7 +207,7 @@ def main() -> None:
     parser.add_argument(
         "--options",
         default=",".join(OPTIONS),
-        help="speed options (DDQN, discrete BCQ, BC: float32 only)",
+        help="speed options (BC and Gaussian BC: float32 only)",
     )
     args = parser.parse_args()
     start = time.perf_counter()
