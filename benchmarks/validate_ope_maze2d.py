@@ -1,10 +1,10 @@
 """FQE against the simulator on maze2d: what `pebl ope` estimates vs the discounted return.
 
-The continuous counterpart of ``python -m pebl.ope validate`` (MinAtar). One data set, a maze2d
-file made with D4RL's recipe (``pebl make-data --env maze2d:umaze --seed 0``). Its "episodes"
-for FQE are the stretches between target switches (the data is one continuing trajectory whose
-``timeouts`` mark the switches; FQE bootstraps across them, so the value it estimates is the
-infinite-horizon one). Deterministic targets:
+The continuous counterpart of ``python -m pebl.experiments.ope_validation`` (MinAtar). One
+data set, a maze2d file made with D4RL's recipe (``pebl make-data --env maze2d:umaze --seed
+0``). Its "episodes" for FQE are the stretches between target switches (the data is one
+continuing trajectory whose ``timeouts`` mark the switches; FQE bootstraps across them, so the
+value it estimates is the infinite-horizon one). Deterministic targets:
 
 * the trained pebl policies given with ``--policy NAME=FILE`` (e.g. PEBL SAC, SAC, BC);
 * ``planner``: the data's own controller made memoryless and noise-free: a PD step
@@ -43,6 +43,7 @@ from pebl.collect.maze2d import D_GAIN, P_GAIN, greedy_next_cells
 from pebl.data import load_hdf5
 from pebl.envs.maze2d import GOAL_RADIUS, Maze2DEnv, goal_cell, goal_xy, maze_walls
 from pebl.errors import PeblError
+from pebl.experiments.ope_validation import plot_validation
 from pebl.io import write_json
 from pebl.ope import (
     DEFAULT_BOOTSTRAP,
@@ -53,10 +54,9 @@ from pebl.ope import (
     estimate_value,
     initial_state_rows,
     load_target,
-    plot_validation,
     provenance,
-    spearman,
 )
+from pebl.uncertainty.metrics import spearman
 
 
 def planner_target(maze: str) -> TargetPolicy:

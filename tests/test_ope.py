@@ -19,7 +19,6 @@ from pebl.ope import (
     load_target,
     resampled_rows,
     rollout_returns,
-    spearman,
     t975,
 )
 
@@ -213,11 +212,7 @@ def test_estimate_value_is_seeded_and_has_a_bootstrap_interval():
     assert none.fits == 1 and np.isnan(none.ci_low) and np.isnan(none.ci_high)
 
 
-def test_helpers_spearman_and_t_quantile():
-    assert spearman([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
-    assert spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
-    assert spearman([1, 2, 2, 3], [1, 2, 3, 4]) == pytest.approx(0.9486833, abs=1e-6)
-    assert np.isnan(spearman([1, 1, 1], [1, 2, 3]))
+def test_t_quantile():
     assert t975(4) == 2.776 and t975(40) == pytest.approx(2.021075, abs=1e-4)
 
 
@@ -327,7 +322,7 @@ def test_cli_bad_input_is_one_line_and_writes_nothing(
 
 
 def test_validation_writes_its_report_and_figure(tmp_path):
-    from pebl.ope import validate
+    from pebl.experiments.ope_validation import validate
 
     report = validate(
         tmp_path,

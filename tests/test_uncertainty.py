@@ -185,6 +185,12 @@ def test_bad_input_is_one_line_pebl_error():
         PriorEnsemble(heads=2, **SMALL).fit(x, y).predict(torch.zeros(3, 5))
 
 
+def test_spearman_ties_and_constants():
+    assert spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
+    assert spearman([1, 2, 2, 3], [1, 2, 3, 4]) == pytest.approx(0.9486833, abs=1e-6)
+    assert np.isnan(spearman([1, 1, 1], [1, 2, 3]))
+
+
 def test_rankdata_auroc_spearman_against_brute_force():
     assert rankdata([3.0, 1.0, 3.0, 2.0]).tolist() == [3.5, 1.0, 3.5, 2.0]
     assert auroc([0.1, 0.2, 0.8, 0.9], [0, 0, 1, 1]) == 1.0
