@@ -34,7 +34,7 @@ import torch
 import pebl
 from pebl.data import load_hdf5
 from pebl.envs.maze2d import maze_extent, wall_rectangles
-from pebl.errors import PeblError
+from pebl.errors import PeblError, run_script
 from pebl.io import write_json
 from pebl.provenance import command_line, machine_info, package_versions
 
@@ -136,8 +136,4 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main(sys.argv[1:]))
-    except PeblError as exc:
-        print(f"pebl: error: {exc}", file=sys.stderr)
-        sys.exit(2)
+    run_script(main)

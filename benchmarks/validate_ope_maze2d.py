@@ -42,7 +42,7 @@ from tqdm import tqdm
 from pebl.collect.maze2d import D_GAIN, P_GAIN, greedy_next_cells
 from pebl.data import load_hdf5
 from pebl.envs.maze2d import GOAL_RADIUS, Maze2DEnv, goal_cell, goal_xy, maze_walls
-from pebl.errors import PeblError
+from pebl.errors import PeblError, run_script
 from pebl.experiments.ope_validation import plot_validation
 from pebl.io import write_json
 from pebl.ope import (
@@ -255,8 +255,4 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main(sys.argv[1:]))
-    except PeblError as exc:
-        print(f"pebl: error: {exc}", file=sys.stderr)
-        sys.exit(2)
+    run_script(main)

@@ -231,3 +231,25 @@ def test_help_shows_every_default():
             assert "(default: None)" not in text and "(default: False)" not in text, where
             checked += 1
     assert checked > 100
+
+
+def test_run_script_exits_with_main_or_one_error_line(monkeypatch, capsys):
+    from pebl.errors import PeblError, run_script
+
+    monkeypatch.setattr(sys, "argv", ["script", "--x", "1"])
+    seen = []
+
+    def ok(argv):
+        seen.append(argv)
+        return 0
+
+    def bad(argv):
+        raise PeblError("--x: not\nusable")
+
+    with pytest.raises(SystemExit) as done:
+        run_script(ok)
+    assert done.value.code == 0 and seen == [["--x", "1"]]
+    with pytest.raises(SystemExit) as failed:
+        run_script(bad)
+    assert failed.value.code == 2
+    assert capsys.readouterr().err == "pebl: error: --x: not usable\n"

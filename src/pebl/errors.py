@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import sys
+from collections.abc import Callable
+
 
 class PeblError(Exception):
     """A problem with user input (data set, config, checkpoint, CLI option), stated in one line."""
@@ -28,3 +31,14 @@ def one_line(text: object, limit: int = 300) -> str:
     """``text`` with its whitespace (newlines included) collapsed, cut to ``limit`` characters:
     library messages (torch's state-dict errors, h5py's) span lines; a PeblError must not."""
     return " ".join(str(text).split())[:limit]
+
+
+def run_script(main: Callable[[list[str]], int]) -> None:
+    """Exit with ``main(sys.argv[1:])``, or with a PeblError's one line ``pebl: error: ...`` and
+    its exit code: the CLI's behaviour for a module or benchmark run as a script."""
+    try:
+        code = main(sys.argv[1:])
+    except PeblError as exc:
+        print(f"pebl: error: {one_line(exc)}", file=sys.stderr)
+        code = exc.exit_code
+    sys.exit(code)

@@ -29,7 +29,7 @@ import torch
 
 from pebl.arguments import bootstrap_count, positive_int
 from pebl.data import Transitions
-from pebl.errors import PeblError
+from pebl.errors import run_script
 from pebl.ope import (
     DEFAULT_BOOTSTRAP,
     DEFAULT_STEPS,
@@ -330,8 +330,4 @@ def main(argv: Sequence[str]) -> int:
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main(sys.argv[1:]))
-    except PeblError as exc:
-        print(f"pebl: error: {exc}", file=sys.stderr)
-        sys.exit(exc.exit_code)
+    run_script(main)
