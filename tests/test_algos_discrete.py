@@ -478,3 +478,81 @@ def test_thesis_pebl_ddqn_is_unchanged_by_the_support_option():
     assert a.q.imitation is None and b.q.imitation is None
     for (k, va), (_, vb) in zip(a.q.state_dict().items(), b.q.state_dict().items(), strict=True):
         assert torch.equal(va, vb), k
+
+
+# --------------------------------------------------------------------------- PEBL DDQN + CQL
+def test_pebl_cql_regulariser_is_masked_per_head_like_the_td_loss():
+    """``cql_alpha``: each head's logsumexp minus its value at the data's action, averaged over
+    the heads each transition's bootstrap mask keeps, then over the batch (by hand)."""
+    from pebl.algos.pebl_ddqn import PeblDDQNSupportConfig
+
+    torch.manual_seed(0)
+    cfg = PeblDDQNSupportConfig(heads=2, hidden=(8,), cql_alpha=0.5)
+    algo = PeblDDQN(OBS, 3, cfg)
+    batch = make_batch(b=2)
+    batch = Batch(
+        obs=batch.obs,
+        action=torch.tensor([1, 2]),
+        reward=batch.reward,
+        terminal=batch.terminal,
+        next_obs=batch.next_obs,
+        mask=torch.tensor([[True, False], [True, True]]),
+    )
+    q = algo.q(batch.obs).detach()  # [H=2, B=2, A=3]
+    per = [
+        [
+            math.log(sum(math.exp(v) for v in q[k, j].tolist())) - q[k, j, batch.action[j]].item()
+            for j in range(2)
+        ]
+        for k in range(2)
+    ]
+    # transition 0: head 0 only; transition 1: the mean of both heads
+    expected = (per[0][0] + (per[0][1] + per[1][1]) / 2) / 2
+    metrics = algo.update(batch)
+    assert metrics["cql_regulariser"].item() == pytest.approx(expected, rel=1e-5)
+
+
+def test_pebl_cql_loss_is_the_support_variants_loss_plus_alpha_times_regulariser():
+    from pebl.algos.pebl_ddqn import PeblDDQNSupportConfig
+
+    torch.manual_seed(0)
+    with_cql = PeblDDQN(OBS, 6, PeblDDQNSupportConfig(heads=3, hidden=(8,), cql_alpha=2.0))
+    plain = PeblDDQN(OBS, 6, PeblDDQNSupportConfig(heads=3, hidden=(8,)))
+    plain.load_state_dict(with_cql.state_dict())  # the same networks and optimizer state
+    batch = make_batch(heads=3)
+    m_cql, m_plain = with_cql.update(batch), plain.update(batch)
+    assert "cql_regulariser" not in m_plain
+    assert m_cql["cql_regulariser"].item() >= 0.0
+    assert m_cql["loss"].item() == pytest.approx(
+        m_plain["loss"].item() + 2.0 * m_cql["cql_regulariser"].item(), rel=1e-6
+    )
+
+
+def test_pebl_cql_values_the_datas_action_above_the_others():
+    from pebl.algos.pebl_ddqn import PeblDDQNConfig
+
+    torch.manual_seed(0)
+    cfg = PeblDDQNConfig(heads=3, hidden=(16,), learning_rate=1e-2, cql_alpha=5.0)
+    algo = PeblDDQN(OBS, 6, cfg)
+    base = make_batch(b=2)
+    batch = Batch(
+        obs=base.obs,
+        action=torch.tensor([3, 3]),
+        reward=torch.zeros(2),
+        terminal=torch.ones(2),
+        next_obs=base.next_obs,
+        mask=torch.ones(2, 3, dtype=torch.bool),
+    )
+    for _ in range(200):
+        algo.update(batch)
+    q = algo.q(batch.obs)  # [H, B, A]
+    others = torch.cat([q[..., :3], q[..., 4:]], dim=-1)
+    assert (q[..., 3:4] > others).all()  # in every head
+    assert algo.act(batch.obs).tolist() == [3, 3]
+
+
+def test_pebl_cql_refuses_a_negative_weight():
+    from pebl.errors import PeblError
+
+    with pytest.raises(PeblError, match="cql_alpha"):
+        PeblDDQN(OBS, 6, PeblDDQNConfig(cql_alpha=-0.1))

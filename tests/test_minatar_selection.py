@@ -171,3 +171,20 @@ def test_a_refused_selection_rewrites_no_table(tmp_path, capsys):
     assert main(["plot", "minatar", "--results", str(ours), "--against", str(theirs)]) == 2
     assert "one step count" in capsys.readouterr().err
     assert sorted(p.name for p in ours.iterdir()) == ["runs"]
+
+
+def test_of_two_accepted_candidates_the_higher_mean_ratio_is_chosen_once_none_is_pending():
+    rows = candidates([10.0, 8.0, 9.0, 11.0])  # mean ratio 0.95
+    better = [dict(r, tag="cql1") for r in candidates([11.0, 9.0, 10.0, 12.0])]  # 1.05
+    out = select(rows + better, grid(), GAMES)
+    assert out["candidates"]["pebl_ddqn_support-cql1"]["verdict"] == "accepted"
+    assert out["chosen"] == "pebl_ddqn_support-cql1"
+    assert "**Chosen: `pebl_ddqn_support-cql1`**" in selection_markdown(out, "grid")
+    pending = select(rows + better[:3], grid(), GAMES)  # cql1 lacks a cell
+    assert pending["chosen"] is None
+    assert "None chosen yet" in selection_markdown(pending, "grid")
+    rejected = select(candidates([9.0] * 4), grid(), GAMES)
+    assert rejected["chosen"] is None
+    assert "no candidate is accepted; `pebl_ddqn_support` stays" in selection_markdown(
+        rejected, "grid"
+    )

@@ -24,6 +24,17 @@ once, since all actions share the torso and the heads' hidden layers), so the lo
 alone cannot tell them apart; the filter removes them, and the lower bound chooses among the
 rest. The learning target stays the ensemble's lower bound.
 
+``cql_alpha`` alpha > 0 (0, off, by default) adds discrete CQL's regulariser to every head,
+masked and normalised as its TD loss (pebl.algos.cql_discrete):
+
+    R   = mean_j  sum_k m_jk [logsumexp_a Q_k(s_j, a) - Q_k(s_j, a_j)] / (sum_k m_jk + 1e-7)
+    L  += alpha * R
+
+It lowers each head's soft maximum over the actions while raising its value at the data's
+action: the data's behaviour ranks the actions where the ensemble's spread cannot (on broad
+data every action is supported and sigma is about the same on all of them). Acting and the
+learning target stay the ensemble's lower bound. A candidate of results/minatar/ablation-75k/.
+
 ``cache_target`` (off by default): the target network changes only at its hard updates, so
 its values at the data set's s' are constants in between. With it, they are computed for the
 whole attached data set after each target update (chunks of 4096 states, under the same speed
@@ -88,6 +99,7 @@ class PeblDDQNConfig:
     prior_torso: str = "shared"  # or "frozen": the priors' own frozen torso (see above)
     support_threshold: float = 0.0  # tau of the support filter; 0: no filter (see above)
     imitation_regulariser: float = 0.01  # the filter's imitation loss: lambda * mean(logit^2)
+    cql_alpha: float = 0.0  # weight of discrete CQL's regulariser on each head; 0: off (above)
     cache_target: bool = False  # the target net's values at the data's s' as a table (above)
 
 
@@ -133,6 +145,8 @@ class PeblDDQN(Algorithm):
             )
         if config.c_pi < 0 or config.c_y < 0:
             raise PeblError("pebl_ddqn: c_pi and c_y must be >= 0")
+        if not config.cql_alpha >= 0:
+            raise PeblError(f"pebl_ddqn: cql_alpha must be >= 0, got {config.cql_alpha}")
         if not 0.0 <= config.support_threshold < 1.0:
             raise PeblError(
                 f"pebl_ddqn: support_threshold must be in [0, 1), got {config.support_threshold}"
@@ -294,6 +308,11 @@ class PeblDDQN(Algorithm):
         idx = batch.action.view(1, -1, 1).expand(q_all.shape[0], -1, 1)
         q_data = q_all.gather(2, idx).squeeze(2)  # [H, B]
         loss = masked_ensemble_loss(huber(q_data, y.expand_as(q_data)), batch.mask)
+        conservative = None
+        if cfg.cql_alpha > 0:
+            per_head = torch.logsumexp(q_all.float(), dim=2) - q_data.float()  # [H, B], >= 0
+            conservative = masked_ensemble_loss(per_head, batch.mask)
+            loss = loss + cfg.cql_alpha * conservative
         imitation_loss = None
         if logits is not None:
             imitation_loss = F.cross_entropy(logits.float(), batch.action)
@@ -305,6 +324,8 @@ class PeblDDQN(Algorithm):
         metrics = {"loss": loss.detach(), "grad_norm": grad_norm, "target_mean": y.mean()}
         if imitation_loss is not None:
             metrics["imitation_loss"] = imitation_loss.detach()
+        if conservative is not None:
+            metrics["cql_regulariser"] = conservative.detach()
         with torch.no_grad():
             q_det = q_all.detach()
             sigma_data = q_data.detach().std(0).mean()

@@ -12,7 +12,10 @@ step count. A candidate is *accepted* when, over all those cells,
 
 *rejected* when every cell has run and either fails; *pending* while a cell lacks the
 candidate, the improved PEBL or a baseline (each missing run is named; a grid run on another
-data set than the candidates' counts as missing). A baseline whose return is not finite is
+data set than the candidates' counts as missing). With several candidates, the *chosen* one
+is the accepted candidate of the highest mean ratio, named once no candidate is pending (a
+pending one might still rank above it); none is chosen while one is pending or where none is
+accepted, and then the improved PEBL stays as it is. A baseline whose return is not finite is
 left out of the best and named; where the best return is <= 0 no ratio exists and the
 verdict is *undecided*.
 """
@@ -112,7 +115,16 @@ def select(
             for seed in DEV_SEEDS:
                 cells.append(_cell(game, eps, seed, labels, ours, theirs, missing))
     verdicts = {label: _verdict(label, cells, missing[label]) for label in labels}
-    return {"steps": steps, "cells": cells, "candidates": verdicts}
+    return {"steps": steps, "cells": cells, "candidates": verdicts, "chosen": chosen(verdicts)}
+
+
+def chosen(verdicts: dict[str, dict]) -> str | None:
+    """The accepted candidate of the highest mean ratio (the first label on a tie), once no
+    candidate is pending; else None."""
+    if any(v["verdict"] == "pending" for v in verdicts.values()):
+        return None
+    accepted = [label for label, v in verdicts.items() if v["verdict"] == "accepted"]
+    return max(accepted, key=lambda label: verdicts[label]["mean_ratio"], default=None)
 
 
 def _cell(
@@ -239,6 +251,16 @@ def selection_markdown(result: dict, against: Path) -> str:
             f"{IMPROVED}'s {v['improved_mean_ratio']:.3f}"
         )
         lines.append(text + (f"; {'; '.join(v['reasons'])}." if v["reasons"] else "."))
+    pending = any(v["verdict"] == "pending" for v in result["candidates"].values())
+    lines.append("")
+    if result.get("chosen"):
+        lines.append(
+            f"**Chosen: `{result['chosen']}`** (the accepted candidate of the highest mean ratio)."
+        )
+    elif pending:
+        lines.append("**None chosen yet**: a candidate is pending.")
+    else:
+        lines.append(f"**None chosen**: no candidate is accepted; `{IMPROVED}` stays.")
     return "\n".join(lines) + "\n"
 
 
