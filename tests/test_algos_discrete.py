@@ -27,6 +27,20 @@ def make_batch(b=2, heads=None, seed=0):
     )
 
 
+def terminal_batch(actions, heads=None):
+    """Two transitions that end at once with reward 0, taking ``actions`` (what the learners
+    that should come to prefer the data's action train on)."""
+    base = make_batch(b=2)
+    return Batch(
+        obs=base.obs,
+        action=torch.tensor(actions),
+        reward=torch.zeros(2),
+        terminal=torch.ones(2),
+        next_obs=base.next_obs,
+        mask=None if heads is None else torch.ones(2, heads, dtype=torch.bool),
+    )
+
+
 class Fixed(torch.nn.Module):
     """A stand-in network returning fixed values, whatever the input."""
 
@@ -370,15 +384,7 @@ def test_cql_pushes_down_actions_the_data_does_not_take():
 
     torch.manual_seed(0)
     algo = DiscreteCQL(OBS, 6, DiscreteCQLConfig(alpha=5.0, hidden=(16,), learning_rate=1e-2))
-    batch = make_batch(b=2)
-    batch = Batch(
-        obs=batch.obs,
-        action=torch.tensor([3, 3]),
-        reward=torch.zeros(2),
-        terminal=torch.ones(2),
-        next_obs=batch.next_obs,
-        mask=None,
-    )
+    batch = terminal_batch([3, 3])
     for _ in range(200):
         algo.update(batch)
     q = algo.q(batch.obs)
@@ -448,15 +454,7 @@ def test_support_variant_learns_the_behaviour_and_acts_inside_it():
 
     torch.manual_seed(0)
     algo = PeblDDQN(OBS, 6, PeblDDQNSupportConfig(heads=3, hidden=(16,), learning_rate=1e-2))
-    base = make_batch(b=2)
-    batch = Batch(
-        obs=base.obs,
-        action=torch.tensor([4, 4]),
-        reward=torch.zeros(2),
-        terminal=torch.ones(2),
-        next_obs=base.next_obs,
-        mask=torch.ones(2, 3, dtype=torch.bool),
-    )
+    batch = terminal_batch([4, 4], heads=3)
     for _ in range(100):
         metrics = algo.update(batch)
     assert metrics["imitation_loss"] < 0.1
@@ -490,14 +488,8 @@ def test_pebl_cql_regulariser_is_masked_per_head_like_the_td_loss():
     cfg = PeblDDQNSupportConfig(heads=2, hidden=(8,), cql_alpha=0.5)
     algo = PeblDDQN(OBS, 3, cfg)
     batch = make_batch(b=2)
-    batch = Batch(
-        obs=batch.obs,
-        action=torch.tensor([1, 2]),
-        reward=batch.reward,
-        terminal=batch.terminal,
-        next_obs=batch.next_obs,
-        mask=torch.tensor([[True, False], [True, True]]),
-    )
+    batch.action = torch.tensor([1, 2])
+    batch.mask = torch.tensor([[True, False], [True, True]])
     q = algo.q(batch.obs).detach()  # [H=2, B=2, A=3]
     per = [
         [
@@ -534,15 +526,7 @@ def test_pebl_cql_values_the_datas_action_above_the_others():
     torch.manual_seed(0)
     cfg = PeblDDQNConfig(heads=3, hidden=(16,), learning_rate=1e-2, cql_alpha=5.0)
     algo = PeblDDQN(OBS, 6, cfg)
-    base = make_batch(b=2)
-    batch = Batch(
-        obs=base.obs,
-        action=torch.tensor([3, 3]),
-        reward=torch.zeros(2),
-        terminal=torch.ones(2),
-        next_obs=base.next_obs,
-        mask=torch.ones(2, 3, dtype=torch.bool),
-    )
+    batch = terminal_batch([3, 3], heads=3)
     for _ in range(200):
         algo.update(batch)
     q = algo.q(batch.obs)  # [H, B, A]
