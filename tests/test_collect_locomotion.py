@@ -518,3 +518,28 @@ def test_a_rerun_ending_with_another_actor_than_the_medium_snapshot_is_refused(
     with pytest.raises(PeblError, match="with another actor than medium.pt"):
         sac_online.recover_action_prefix(run, TINY_WIDE, 300, logged, progress=False)
     assert not (run / "recovery").exists()
+
+
+def test_medium_replay_without_any_action_log_reruns_the_start_from_the_checkpoint(
+    tmp_path, monkeypatch
+):
+    """A clean checkout has neither log (both are data kept out of git): medium-replay then
+    rebuilds the prefix by rerunning the run's start with the configuration and speed options
+    its checkpoint and history record, and replays the same transitions as from the log."""
+    from pebl.collect.locomotion import generate_locomotion
+
+    monkeypatch.setattr(sac_online, "CANDIDATES_FROM", 0.5)
+    monkeypatch.setattr(sac_online, "SELECT_EPISODES", 2)
+    train_online_sac(TINY_WIDE, tmp_path, progress=False)
+    from_log = generate_locomotion("hopper-medium-replay", 0, tmp_path, progress=False)
+    for name in ("trajectory.npz", "medium_replay.npz"):
+        (tmp_path / name).unlink(missing_ok=True)
+    rebuilt = generate_locomotion("hopper-medium-replay", 0, tmp_path, progress=False)
+    assert (tmp_path / "medium_replay.npz").is_file()
+    assert not (tmp_path / "recovery").exists()
+    assert torch.equal(from_log.observations, rebuilt.observations)
+    assert torch.equal(from_log.actions, rebuilt.actions)
+    (tmp_path / "medium_replay.npz").unlink()
+    (tmp_path / "state.pt").unlink()
+    with pytest.raises(PeblError, match="no medium_replay.npz, trajectory.npz or state.pt"):
+        generate_locomotion("hopper-medium-replay", 0, tmp_path, progress=False)

@@ -29,7 +29,12 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from pebl.collect.sac_online import ReplayBuffer, load_actor, replay_trajectory
+from pebl.collect.sac_online import (
+    ReplayBuffer,
+    load_actor,
+    rebuild_medium_replay_log,
+    replay_trajectory,
+)
 from pebl.data import Transitions
 from pebl.envs.locomotion import TASKS, gym_id, locomotion_dims, make_locomotion
 from pebl.errors import PeblError
@@ -149,10 +154,12 @@ def medium_replay(run_dir: Path, task: str, medium_step: int) -> dict[str, np.nd
     log_path = run_dir / "medium_replay.npz"
     if not log_path.is_file():
         log_path = run_dir / "trajectory.npz"
+    if not log_path.is_file() and (run_dir / "state.pt").is_file():
+        log_path = rebuild_medium_replay_log(run_dir)  # rerun the run's start (hours)
     if not log_path.is_file():
         raise PeblError(
-            f"{run_dir}: no medium_replay.npz or trajectory.npz (the SAC run's action log, "
-            "which medium-replay is replayed from)"
+            f"{run_dir}: no medium_replay.npz, trajectory.npz or state.pt (the SAC run's "
+            "action log, which medium-replay is replayed from, or its checkpoint)"
         )
     try:
         with np.load(log_path, allow_pickle=False) as log:

@@ -796,6 +796,34 @@ def write_medium_replay_log(
     return out
 
 
+def rebuild_medium_replay_log(run_dir: str | Path, progress: bool = True) -> Path:
+    """``medium_replay.npz`` for a finished run whose action log is not here (a clean
+    checkout: the log is data kept out of git), regenerated from code and seed by rerunning
+    the run's start with the configuration its ``state.pt`` records and the speed options its
+    ``history.json`` records up to the medium step (:func:`recover_action_prefix`, which
+    refuses a rerun that does not repeat the run: another machine or build)."""
+    run_dir = Path(run_dir)
+    state = load_torch(run_dir / "state.pt")
+    try:
+        fields = json.loads(str(state["config_json"]))
+        fields["hidden"] = tuple(fields["hidden"])
+        fields["snapshot_window"] = tuple(fields["snapshot_window"])
+        cfg = OnlineSACConfig(**fields)
+        medium_step = int(json.loads((run_dir / "medium.json").read_text())["step"])
+        history = json.loads((run_dir / "history.json").read_text())
+        compiled = {bool(h["compiled"]) for h in history if int(h["step"]) <= medium_step}
+    except (KeyError, TypeError, ValueError, OSError) as exc:
+        raise PeblError(f"{run_dir}: cannot read the run's configuration ({exc})") from None
+    cfg.validate()
+    if len(compiled) != 1:
+        raise PeblError(
+            f"{run_dir}: its first {medium_step} steps ran under more than one speed option; "
+            "a rerun cannot repeat them"
+        )
+    speed = SpeedOptions(compile=compiled.pop())
+    return write_medium_replay_log(run_dir, recover=cfg, speed=speed, progress=progress)
+
+
 def _logged_steps(path: Path) -> int | None:
     """The number of actions in an action log, or None where it is not readable."""
     try:
