@@ -492,6 +492,26 @@ def test_a_rerun_that_scores_other_episodes_is_refused(tmp_path, monkeypatch):
     assert not (run / "medium_replay.npz").exists() and not (run / "expert.pt").exists()
 
 
+def test_a_rerun_stops_at_its_first_episode_that_differs(tmp_path, monkeypatch):
+    """The rerun checks each episode as it ends: one whose first logged return differs stops
+    before any evaluation (step 300), not at the medium step, and leaves no folder behind."""
+    run = tmp_path / "lost"
+    _killed_late(tmp_path, monkeypatch, run)
+    logged = json.loads(load_torch(run / "state.pt")["episode_returns_json"])
+    evaluations = []
+    real_evaluate = sac_online.evaluate_policy
+    monkeypatch.setattr(
+        sac_online,
+        "evaluate_policy",
+        lambda *a, **k: evaluations.append(k.get("seed")) or real_evaluate(*a, **k),
+    )
+    with pytest.raises(PeblError, match="scores episode 0 "):
+        sac_online.recover_action_prefix(
+            run, TINY_WIDE, 900, [logged[0] + 1.0, *logged[1:]], progress=False
+        )
+    assert evaluations == [] and not (run / "recovery").exists()
+
+
 def test_a_checkpoint_before_the_candidates_cannot_end_the_run(tmp_path, monkeypatch):
     run = tmp_path / "lost"
     ended = _killed_late(tmp_path, monkeypatch, run)

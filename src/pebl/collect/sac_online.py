@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -380,6 +381,15 @@ def read_checkpoint(run_dir: Path, config_json: str, total_steps: int, act_dim: 
     )
 
 
+class RerunDiverged(Exception):
+    """A rerun (``train_online_sac(expect_returns=...)``) scored episode ``index`` ``got``
+    where the run it repeats logged ``logged``."""
+
+    def __init__(self, index: int, got: float, logged: float) -> None:
+        super().__init__(f"scores episode {index} {got!r}, the run logged {logged!r}")
+        self.index, self.got, self.logged = index, got, logged
+
+
 def train_online_sac(
     cfg: OnlineSACConfig,
     run_dir: str | Path,
@@ -387,10 +397,13 @@ def train_online_sac(
     speed: SpeedOptions | None = None,
     *,
     choose_expert: bool = True,
+    expect_returns: Sequence[float] | None = None,
 ) -> Path:
     """Train (or resume) online SAC; returns the path of the chosen expert (``expert.pt``), or
     with ``choose_expert=False`` that of the final checkpoint (``state.pt``: a run's prefix
-    rerun by :func:`recover_action_prefix`)."""
+    rerun by :func:`recover_action_prefix`). ``expect_returns``: the episode returns another
+    run logged, which this one must repeat; the first episode that scores otherwise stops it
+    with :class:`RerunDiverged` (a rerun on another machine fails in minutes, not hours)."""
     from pebl.envs.scores import reference_returns
 
     cfg.validate()
@@ -543,6 +556,12 @@ def train_online_sac(
             write_json(run_dir / "history.json", history)
         if term or trunc:
             episode_returns.append(ep_return)
+            i = len(episode_returns) - 1
+            logged = None if expect_returns is None else expect_returns[i : i + 1]
+            if logged and ep_return != logged[0]:  # a rerun that does not repeat its run
+                bar.close()
+                log.close()
+                raise RerunDiverged(i, ep_return, float(logged[0]))
             if step >= next_checkpoint:  # before the reset: a resumed run draws its seed anew
                 checkpoint()
                 next_checkpoint = (step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
@@ -847,24 +866,33 @@ def recover_action_prefix(
     the run's) to step ``until`` in ``run_dir/recovery`` (resumable). Training is
     deterministic on one machine and software stack, and nothing before step ``until``
     depends on the planned length, so the rerun takes the same actions; that is checked, not
-    assumed: every episode it completes must score exactly the return the run logged, or the
-    recovery is refused (another machine, build or setting), and so is a rerun whose actor at
+    assumed: every episode it completes must score exactly the return the run logged, checked as
+    each episode ends (a rerun that does not repeat the run stops at its first differing
+    episode, minutes in, not at ``until``), or the recovery is refused (another machine,
+    build or setting), and so is a rerun whose actor at
     ``until`` differs from ``medium.pt`` (the snapshot of that step); a refused rerun's folder
     is removed."""
     from dataclasses import replace
 
     prefix = replace(cfg, total_steps=until)
     scratch = run_dir / "recovery"
-    train_online_sac(prefix, scratch, progress=progress, speed=speed, choose_expert=False)
-    _, act_dim = _task_dims(cfg.task)
-    rerun = read_checkpoint(scratch, prefix.to_json(), until, act_dim)
-    got = rerun.episode_returns
     problem = None
-    if len(got) > len(logged_returns):
-        problem = "completes more episodes than the run logged"
-    for i, (a, b) in enumerate(zip(got, logged_returns, strict=False)):
-        if problem is None and a != b:
-            problem = f"scores episode {i} {a!r}, the run logged {b!r}"
+    try:
+        train_online_sac(
+            prefix,
+            scratch,
+            progress=progress,
+            speed=speed,
+            choose_expert=False,
+            expect_returns=[float(r) for r in logged_returns],
+        )
+    except RerunDiverged as diverged:  # checked episode by episode: stops at the first
+        problem = str(diverged)
+    if problem is None:
+        _, act_dim = _task_dims(cfg.task)
+        rerun = read_checkpoint(scratch, prefix.to_json(), until, act_dim)
+        if len(rerun.episode_returns) > len(logged_returns):
+            problem = "completes more episodes than the run logged"
     medium = run_dir / "medium.pt"
     if problem is None and medium.is_file():  # the rerun's last actor is the snapshot's
         mine, _ = load_actor(scratch / "final.pt")
