@@ -3,6 +3,7 @@
 import json
 import shutil
 
+import pytest
 import torch
 
 from pebl.cli import main
@@ -274,6 +275,37 @@ def test_length_table_pairs_the_same_learner_on_the_same_data(tmp_path):
     # nothing to pair: no file
     assert write_length_table([result(75_000, 2.0, heads=3)], tmp_path / "alone") == 0
     assert not (tmp_path / "alone" / "by_length.md").exists()
+
+
+def test_the_time_estimate_prefers_runs_of_the_planned_length(tmp_path, monkeypatch):
+    """A run of the planned length carries its profile's per-step costs: it is used before the
+    algorithm's runs of other lengths, and a same-class variant's at that length before those."""
+    from pebl.experiments import runner
+
+    runs = tmp_path / "results" / "minatar" / "some" / "runs"
+    runs.mkdir(parents=True)
+    for i, (algo, steps, seconds) in enumerate(
+        (
+            ("ddqn", 1000, 400.0),
+            ("ddqn", 9000, 900.0),
+            ("pebl_ddqn", 1000, 500.0),
+            ("pebl_ddqn_support", 9000, 1800.0),
+        )
+    ):
+        record = {"algo": algo, "gradient_steps": steps, "wall_time_s": seconds}
+        (runs / f"r{i}.json").write_text(json.dumps({**record, "machine": {"cpu": "c"}}))
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr("pebl.provenance.cpu_model", lambda: "c")
+    for algo, steps, per_step in (
+        ("ddqn", 9000, 0.1),  # its own run of that length, not the median with the 1000-step one
+        ("ddqn", 5000, 0.25),  # no run of that length: every run of the algorithm
+        ("pebl_ddqn", 9000, 0.2),  # the support variant's at that length
+        ("pebl_ddqn", 1000, 0.5),
+    ):
+        plan = runner.estimate("minatar", [PlannedRun(tmp_path / "x.json", algo, steps)])
+        assert plan.hours == pytest.approx(per_step * steps / 3600), (algo, steps)
+        named = "pebl_ddqn not run at 9000 steps here: pebl_ddqn_support's rate there assumed"
+        assert (named in plan.assumed) == (algo == "pebl_ddqn" and steps == 9000)
 
 
 def test_the_time_estimate_needs_no_results_folder(tmp_path, monkeypatch):

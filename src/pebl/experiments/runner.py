@@ -19,7 +19,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -99,33 +99,56 @@ def experiment_arguments(p: argparse.ArgumentParser) -> None:
         )
 
 
+def _per_step_times(
+    paths: Iterable[Path], identified: bool = False
+) -> Iterator[tuple[str, int, float, str | None]]:
+    """(algorithm, gradient steps, wall seconds per step, CPU model) of each run result among
+    ``paths`` (files that are no run result are skipped; ``identified``: also those without a
+    pebl run's ``identity``, such as another library's)."""
+    for path in paths:
+        try:
+            r = json.loads(path.read_text())
+            algo, steps = r["algo"], int(r["gradient_steps"])
+            per_step = float(r["wall_time_s"]) / steps
+            run_cpu = (r.get("machine") or {}).get("cpu")
+        except (ValueError, KeyError, TypeError, ZeroDivisionError, AttributeError, OSError):
+            continue
+        if isinstance(algo, str) and not (identified and "identity" not in r):
+            yield algo, steps, per_step, run_cpu
+
+
 def _run_rates(
     paths: Iterable[Path], cpu: str | None, identified: bool = False
 ) -> dict[str, tuple[float, bool]]:
     """Median wall time per gradient step of each algorithm over the result files ``paths``
-    (files that are no run result are skipped; ``identified``: also those without a pebl run's
-    ``identity``, such as another library's), and whether it is of CPU model ``cpu``'s runs:
-    with ``cpu``, an algorithm's runs on that CPU alone where it has any (machines differ by
-    ~2x)."""
+    (:func:`_per_step_times`), and whether it is of CPU model ``cpu``'s runs: with ``cpu``, an
+    algorithm's runs on that CPU alone where it has any (machines differ by ~2x)."""
     import statistics
 
     here: dict[str, list[float]] = {}
     anywhere: dict[str, list[float]] = {}
-    for path in paths:
-        try:
-            r = json.loads(path.read_text())
-            algo, per_step = r["algo"], float(r["wall_time_s"]) / r["gradient_steps"]
-            run_cpu = (r.get("machine") or {}).get("cpu")
-        except (ValueError, KeyError, TypeError, ZeroDivisionError, AttributeError, OSError):
-            continue
-        if not isinstance(algo, str) or (identified and "identity" not in r):
-            continue
+    for algo, _, per_step, run_cpu in _per_step_times(paths, identified):
         anywhere.setdefault(algo, []).append(per_step)
         if cpu is not None and run_cpu == cpu:
             here.setdefault(algo, []).append(per_step)
     return {
         algo: (statistics.median(here.get(algo) or t), algo in here) for algo, t in anywhere.items()
     }
+
+
+def seconds_per_step_at_length(name: str, cpu: str | None) -> dict[tuple[str, int], float]:
+    """Median wall time per gradient step of each (algorithm, gradient steps) over CPU model
+    ``cpu``'s result files under ``results/<name>/``: a run of the planned length shares its
+    profile's per-step costs (evaluations, data set, the profile's settings such as the MinAtar
+    75k profiles' ``cache_target``), which a run of another length does not."""
+    import statistics
+
+    times: dict[tuple[str, int], list[float]] = {}
+    paths = Path("results", name).glob("*/runs/*.json")
+    for algo, steps, per_step, run_cpu in _per_step_times(paths):
+        if cpu is not None and run_cpu == cpu:
+            times.setdefault((algo, steps), []).append(per_step)
+    return {key: statistics.median(t) for key, t in times.items()}
 
 
 def seconds_per_step(name: str, cpu: str | None = None) -> dict[str, float]:
@@ -209,13 +232,30 @@ def estimate(name: str, runs: Sequence[PlannedRun]) -> PlanEstimate:
             guessed[algo] = FALLBACK_SECONDS_PER_STEP
             assumed.append(f"{algo} not run yet: {FALLBACK_SECONDS_PER_STEP} s a step assumed")
     rate = {**rates, **guessed}
-    hours = sum(rate[run.algo] * (run.steps - started.get(run, 0)) for run in left) / 3600
+    at_length = seconds_per_step_at_length(name, cpu_model())
+
+    def per_step(run: PlannedRun) -> float:
+        """This CPU's runs of the same algorithm and length, else of a same-class algorithm
+        at that length (a named variant, the same update), else the algorithm's rate."""
+        if (run.algo, run.steps) in at_length:
+            return at_length[run.algo, run.steps]
+        other = stand_in(run.algo, [a for a, steps in at_length if steps == run.steps])
+        if other is None:
+            return rate[run.algo]
+        note = f"{run.algo} not run at {run.steps} steps here: {other}'s rate there assumed"
+        if note not in assumed:
+            assumed.append(note)
+        return at_length[other, run.steps]
+
+    hours = sum(per_step(run) * (run.steps - started.get(run, 0)) for run in left) / 3600
     return PlanEstimate(left, started, again, hours, assumed, state)
 
 
 def describe_plan(name: str, runs: Sequence[PlannedRun], plan: PlanEstimate | None = None) -> str:
     """One line: how many runs, how many are done, and the estimated time of the rest (from
-    this CPU's runs where an algorithm has some; an algorithm this experiment never ran takes
+    this CPU's runs of the same algorithm and length where there are some, else of a
+    same-class algorithm at that length (:func:`stand_in`, named with it), else this CPU's
+    runs of the algorithm at any length; an algorithm this experiment never ran takes
     the rate of a measured one of its class (:func:`stand_in`), else its own rate in another
     experiment (:func:`rates_elsewhere`), else a fixed guess, and is named with it).
     A started run counts only the steps after its checkpoint's; a finished one with fewer
