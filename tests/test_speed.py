@@ -71,6 +71,41 @@ def test_speed_options_enter_a_run_identity_only_when_set():
     assert fast["compile"] is True and fast["precision"] == "bf16"
 
 
+def test_auto_precision_keeps_a_started_runs_precision_where_it_runs_at_speed(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+):
+    """--precision auto on a run already started (the machine may have changed since): it
+    keeps the precision its checkpoint's identity records where the device computes it
+    natively, and a bf16 run on a device without native bf16 is refused in one line."""
+    import json
+
+    from pebl.experiments.grid import run_precision
+    from pebl.rundir import started_precision
+
+    def started(name: str, precision: str | None) -> Path:
+        run = tmp_path / name
+        run.mkdir()
+        tc = {} if precision is None else {"precision": precision}
+        identity = json.dumps({"train_config": tc})
+        torch.save({"identity_json": identity, "step": 10}, run / "checkpoint.pt")
+        return run
+
+    fresh, f32, bf16 = tmp_path / "fresh", started("f32", None), started("bf16", "bf16")
+    assert started_precision(fresh) is None and started_precision(f32) == "float32"
+    assert started_precision(bf16) == "bf16"
+    for native in (True, False):
+        monkeypatch.setattr("pebl.speed.native_bf16", lambda device="cpu", n=native: n)
+        resolved = "bf16" if native else "float32"
+        assert run_precision("auto", resolved, fresh, "cpu") == resolved
+        assert run_precision("auto", resolved, f32, "cpu") == "float32"
+        assert run_precision("float32", "float32", bf16, "cpu") == "float32"  # asked: as asked
+    monkeypatch.setattr("pebl.speed.native_bf16", lambda device="cpu": True)
+    assert run_precision("auto", "bf16", bf16, "cpu") == "bf16"
+    monkeypatch.setattr("pebl.speed.native_bf16", lambda device="cpu": False)
+    with pytest.raises(PeblError, match="started in bf16 under --precision auto.*--precision bf16"):
+        run_precision("auto", "float32", bf16, "cpu")
+
+
 def test_a_copied_algorithm_does_not_share_the_original_wrappers():
     ref, fast = _pair(SpeedOptions(precision="bf16"))
     batch = _sac_batch()

@@ -189,6 +189,22 @@ def checkpoint_step(run_dir: str | Path, name: str = "checkpoint.pt") -> int:
     return step if isinstance(step, int) and not isinstance(step, bool) and step > 0 else 0
 
 
+def started_precision(run_dir: str | Path) -> str | None:
+    """The precision (``float32``, ``bf16``) the run whose checkpoint is in ``run_dir`` trains
+    in, by its identity; None without a readable checkpoint. Read memory-mapped, like
+    :func:`checkpoint_step`; the run itself checks the rest of its identity."""
+    path = Path(run_dir) / "checkpoint.pt"
+    if not path.is_file():
+        return None
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+        train_config = json.loads(ck["identity_json"])["train_config"]
+    except Exception:  # not readable here: the run itself says what is wrong with it
+        return None
+    precision = train_config.get("precision", "float32") if isinstance(train_config, dict) else None
+    return precision if isinstance(precision, str) else None
+
+
 class RunDir:
     """One run's directory (module docstring); its other methods run inside :meth:`locked`.
 

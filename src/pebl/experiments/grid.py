@@ -80,6 +80,28 @@ def reuse_result(path: Path, steps: int, episodes: int, run_dir: Path | None = N
     return run_dir is not None and not (run_dir / "policy.pt").is_file()
 
 
+def run_precision(requested: str, resolved: str, run_dir: Path, device: str) -> str:
+    """One run's precision under ``--precision requested`` (``resolved`` for this device by
+    :func:`pebl.speed.resolve_precision`). With ``auto``, a run already started keeps the
+    precision its checkpoint records (part of its identity: another would refuse to resume
+    it) where this device runs that at speed: float32 anywhere, bf16 where it is native. A
+    bf16 run here without native bf16 is refused in one line, not resumed ~30x slower and not
+    restarted (its steps would be lost unasked). Other requests are taken as they are."""
+    from pebl.rundir import started_precision
+    from pebl.speed import native_bf16
+
+    started = started_precision(run_dir) if requested == "auto" else None
+    if started is None or started == resolved:
+        return resolved
+    if started == "float32" or native_bf16(device):
+        return started
+    raise PeblError(
+        f"{run_dir}: started in {started} under --precision auto, which this device does not "
+        f"compute natively (~30x slower): rerun with --precision {started} to finish it here, "
+        f"or move the directory away to train it again in {resolved}"
+    )
+
+
 def speed_label(result: dict[str, Any]) -> str:
     """How a run's updates were computed: ``float32`` (the reference), ``compile``, ``bf16``..."""
     tc = result.get("train_config") or {}
@@ -391,7 +413,13 @@ class Grid(Generic[CellT, ProfileT]):
                             build=build,
                             run_dir=run_dir,
                             result=results / "runs" / f"{name}.json",
-                            train_config=replace(cfg, seed=seed),
+                            train_config=replace(
+                                cfg,
+                                seed=seed,
+                                precision=run_precision(
+                                    args.precision, cfg.precision, run_dir, args.device
+                                ),
+                            ),
                             overrides={k: v for k, v in profile.overrides if k in fields}
                             | overrides,
                             env=self.env(cell),
