@@ -284,27 +284,33 @@ def test_the_time_estimate_prefers_runs_of_the_planned_length(tmp_path, monkeypa
 
     runs = tmp_path / "results" / "minatar" / "some" / "runs"
     runs.mkdir(parents=True)
-    for i, (algo, steps, seconds) in enumerate(
+    for i, (algo, steps, seconds, *precision) in enumerate(
         (
             ("ddqn", 1000, 400.0),
             ("ddqn", 9000, 900.0),
             ("pebl_ddqn", 1000, 500.0),
             ("pebl_ddqn_support", 9000, 1800.0),
+            ("pebl_ddqn_support", 9000, 720.0, "bf16"),
         )
     ):
         record = {"algo": algo, "gradient_steps": steps, "wall_time_s": seconds}
+        if precision:
+            record["train_config"] = {"precision": precision[0]}
         (runs / f"r{i}.json").write_text(json.dumps({**record, "machine": {"cpu": "c"}}))
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr("pebl.provenance.cpu_model", lambda: "c")
-    for algo, steps, per_step in (
-        ("ddqn", 9000, 0.1),  # its own run of that length, not the median with the 1000-step one
-        ("ddqn", 5000, 0.25),  # no run of that length: every run of the algorithm
-        ("pebl_ddqn", 9000, 0.2),  # the support variant's at that length
-        ("pebl_ddqn", 1000, 0.5),
+    for algo, steps, precision, per_step in (
+        ("ddqn", 9000, None, 0.1),  # its own run of that length, not the median with 1000 steps
+        ("ddqn", 5000, None, 0.25),  # no run of that length: every run of the algorithm
+        ("pebl_ddqn", 9000, None, 0.2),  # the support variant's at that length (float32)
+        ("pebl_ddqn", 9000, "bf16", 0.08),  # and in bf16, its bf16 run's
+        ("pebl_ddqn", 1000, None, 0.5),
+        ("pebl_ddqn", 1000, "bf16", 0.5),  # no bf16 run at that length: the float32 one's
     ):
-        plan = runner.estimate("minatar", [PlannedRun(tmp_path / "x.json", algo, steps)])
+        run = PlannedRun(tmp_path / "x.json", algo, steps, precision=precision)
+        plan = runner.estimate("minatar", [run])
         assert plan.hours == pytest.approx(per_step * steps / 3600), (algo, steps)
-        named = "pebl_ddqn not run at 9000 steps here: pebl_ddqn_support's rate there assumed"
+        named = "pebl_ddqn not run at 9000 steps here: pebl_ddqn_support's rate assumed"
         assert (named in plan.assumed) == (algo == "pebl_ddqn" and steps == 9000)
 
 

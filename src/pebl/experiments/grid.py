@@ -190,6 +190,7 @@ class PlannedRun(NamedTuple):
     steps: int
     run_dir: Path | None = None
     episodes: int | None = None  # final-evaluation episodes (None: any count is finished)
+    precision: str | None = None  # float32 or bf16 (None: not known)
 
     def finished(self) -> bool | None:
         """True: finished, kept as it is (:func:`reuse_result`); False: finished over fewer
@@ -211,7 +212,14 @@ class PlannedRun(NamedTuple):
 def planned_from(specs: list[RunSpec]) -> list[PlannedRun]:
     """The plan of each run spec, in running order."""
     return [
-        PlannedRun(s.result, s.algo, s.train_config.steps, s.run_dir, s.train_config.eval_episodes)
+        PlannedRun(
+            s.result,
+            s.algo,
+            s.train_config.steps,
+            s.run_dir,
+            s.train_config.eval_episodes,
+            s.train_config.precision,
+        )
         for s in specs
     ]
 

@@ -22,7 +22,7 @@ import json
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from pebl.arguments import speed_arguments
 from pebl.errors import PeblError
@@ -99,22 +99,29 @@ def experiment_arguments(p: argparse.ArgumentParser) -> None:
         )
 
 
-def _per_step_times(
-    paths: Iterable[Path], identified: bool = False
-) -> Iterator[tuple[str, int, float, str | None]]:
-    """(algorithm, gradient steps, wall seconds per step, CPU model) of each run result among
-    ``paths`` (files that are no run result are skipped; ``identified``: also those without a
-    pebl run's ``identity``, such as another library's)."""
+class _RunTime(NamedTuple):
+    algo: str
+    steps: int
+    per_step: float  # wall seconds per gradient step
+    cpu: str | None  # CPU model
+    precision: str  # float32 or bf16
+
+
+def _per_step_times(paths: Iterable[Path], identified: bool = False) -> Iterator[_RunTime]:
+    """The wall time per step of each run result among ``paths``, with what it depends on
+    (files that are no run result are skipped; ``identified``: also those without a pebl
+    run's ``identity``, such as another library's)."""
     for path in paths:
         try:
             r = json.loads(path.read_text())
             algo, steps = r["algo"], int(r["gradient_steps"])
             per_step = float(r["wall_time_s"]) / steps
             run_cpu = (r.get("machine") or {}).get("cpu")
+            precision = (r.get("train_config") or {}).get("precision") or "float32"
         except (ValueError, KeyError, TypeError, ZeroDivisionError, AttributeError, OSError):
             continue
         if isinstance(algo, str) and not (identified and "identity" not in r):
-            yield algo, steps, per_step, run_cpu
+            yield _RunTime(algo, steps, per_step, run_cpu, str(precision))
 
 
 def _run_rates(
@@ -127,27 +134,27 @@ def _run_rates(
 
     here: dict[str, list[float]] = {}
     anywhere: dict[str, list[float]] = {}
-    for algo, _, per_step, run_cpu in _per_step_times(paths, identified):
-        anywhere.setdefault(algo, []).append(per_step)
-        if cpu is not None and run_cpu == cpu:
-            here.setdefault(algo, []).append(per_step)
+    for run in _per_step_times(paths, identified):
+        anywhere.setdefault(run.algo, []).append(run.per_step)
+        if cpu is not None and run.cpu == cpu:
+            here.setdefault(run.algo, []).append(run.per_step)
     return {
         algo: (statistics.median(here.get(algo) or t), algo in here) for algo, t in anywhere.items()
     }
 
 
-def seconds_per_step_at_length(name: str, cpu: str | None) -> dict[tuple[str, int], float]:
-    """Median wall time per gradient step of each (algorithm, gradient steps) over CPU model
-    ``cpu``'s result files under ``results/<name>/``: a run of the planned length shares its
-    profile's per-step costs (evaluations, data set, the profile's settings such as the MinAtar
-    75k profiles' ``cache_target``), which a run of another length does not."""
+def seconds_per_step_at_length(name: str, cpu: str | None) -> dict[tuple[str, int, str], float]:
+    """Median wall time per gradient step of each (algorithm, gradient steps, precision) over
+    CPU model ``cpu``'s result files under ``results/<name>/``: a run of the planned length
+    shares its profile's per-step costs (evaluations, data set, the profile's settings such as
+    the MinAtar 75k profiles' ``cache_target``), which a run of another length does not, and
+    bf16 runs PEBL's updates ~2.4x faster than float32 where it is native."""
     import statistics
 
-    times: dict[tuple[str, int], list[float]] = {}
-    paths = Path("results", name).glob("*/runs/*.json")
-    for algo, steps, per_step, run_cpu in _per_step_times(paths):
-        if cpu is not None and run_cpu == cpu:
-            times.setdefault((algo, steps), []).append(per_step)
+    times: dict[tuple[str, int, str], list[float]] = {}
+    for run in _per_step_times(Path("results", name).glob("*/runs/*.json")):
+        if cpu is not None and run.cpu == cpu:
+            times.setdefault((run.algo, run.steps, run.precision), []).append(run.per_step)
     return {key: statistics.median(t) for key, t in times.items()}
 
 
@@ -235,17 +242,26 @@ def estimate(name: str, runs: Sequence[PlannedRun]) -> PlanEstimate:
     at_length = seconds_per_step_at_length(name, cpu_model())
 
     def per_step(run: PlannedRun) -> float:
-        """This CPU's runs of the same algorithm and length, else of a same-class algorithm
-        at that length (a named variant, the same update), else the algorithm's rate."""
-        if (run.algo, run.steps) in at_length:
-            return at_length[run.algo, run.steps]
-        other = stand_in(run.algo, [a for a, steps in at_length if steps == run.steps])
-        if other is None:
-            return rate[run.algo]
-        note = f"{run.algo} not run at {run.steps} steps here: {other}'s rate there assumed"
-        if note not in assumed:
-            assumed.append(note)
-        return at_length[other, run.steps]
+        """This CPU's runs of the same algorithm and length in the run's precision, else of a
+        same-class algorithm (a named variant, the same update) there; then the same in any
+        precision (the slower one where both ran); else the algorithm's rate."""
+        precision = run.precision or "float32"
+        for same_precision in (True, False):
+            there = {
+                (a, p): t
+                for (a, steps, p), t in at_length.items()
+                if steps == run.steps and (p == precision or not same_precision)
+            }
+            algos = {a for a, _ in there}
+            other = run.algo if run.algo in algos else stand_in(run.algo, algos)
+            if other is None:
+                continue
+            if other != run.algo:
+                note = f"{run.algo} not run at {run.steps} steps here: {other}'s rate assumed"
+                if note not in assumed:
+                    assumed.append(note)
+            return max(t for (a, _), t in there.items() if a == other)
+        return rate[run.algo]
 
     hours = sum(per_step(run) * (run.steps - started.get(run, 0)) for run in left) / 3600
     return PlanEstimate(left, started, again, hours, assumed, state)
@@ -253,8 +269,8 @@ def estimate(name: str, runs: Sequence[PlannedRun]) -> PlanEstimate:
 
 def describe_plan(name: str, runs: Sequence[PlannedRun], plan: PlanEstimate | None = None) -> str:
     """One line: how many runs, how many are done, and the estimated time of the rest (from
-    this CPU's runs of the same algorithm and length where there are some, else of a
-    same-class algorithm at that length (:func:`stand_in`, named with it), else this CPU's
+    this CPU's runs of the same algorithm, length and precision where there are some, else of
+    a same-class algorithm there (:func:`stand_in`, named with it), else this CPU's
     runs of the algorithm at any length; an algorithm this experiment never ran takes
     the rate of a measured one of its class (:func:`stand_in`), else its own rate in another
     experiment (:func:`rates_elsewhere`), else a fixed guess, and is named with it).
