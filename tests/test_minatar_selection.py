@@ -73,6 +73,24 @@ def test_equal_mean_ratio_or_one_positive_over_estimation_is_rejected():
     ]
 
 
+def test_one_over_estimating_run_rejects_a_candidate_before_its_other_cells_run():
+    """Criterion 2 needs every cell <= 0: once one run over-estimates it cannot hold, so the
+    verdict is final without the missing runs, which are named as not needed (no baseline
+    is needed for it either); a candidate without such a run stays pending."""
+    rows = candidates([3.0, 12.0, 12.0, 12.0])[1:2]  # breakout eps 0.8 only
+    rows[0]["overestimation"]["mean"] = 3.41
+    out = select(rows, grid(skip={("bc", "breakout", 0.8)}), GAMES)
+    verdict = out["candidates"]["pebl_ddqn_support-cy0.01"]
+    assert verdict["verdict"] == "rejected" and out["chosen"] is None
+    assert verdict["reasons"] == ["over-estimation +3.41 > 0 at breakout ε = 0.8"]
+    assert "pebl_ddqn_support-cy0.01 at space_invaders ε = 0.8 seed 0" in verdict["not_needed"]
+    text = selection_markdown(out, "results/grid")
+    assert "**rejected** before its other cells ran" in text and "None chosen**" in text
+    rows[0]["overestimation"]["mean"] = -0.2
+    again = select(rows, grid(), GAMES)["candidates"]["pebl_ddqn_support-cy0.01"]
+    assert again["verdict"] == "pending"
+
+
 def test_a_missing_baseline_or_candidate_cell_leaves_it_pending_and_named():
     rows = candidates([12.0] * 4)[:3]  # no space_invaders eps 0.8
     out = select(rows, grid(skip={("bcq", "breakout", 0.8)}), GAMES)

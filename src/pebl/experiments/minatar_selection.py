@@ -10,9 +10,11 @@ step count. A candidate is *accepted* when, over all those cells,
    cell, same data set, seed and steps) is higher than the improved PEBL's, and
 2. its over-estimation of the ensemble mean at s0 is <= 0 in every cell;
 
-*rejected* when every cell has run and either fails; *pending* while a cell lacks the
-candidate, the improved PEBL or a baseline (each missing run is named; a grid run on another
-data set than the candidates' counts as missing). With several candidates, the *chosen* one
+*rejected* when every cell has run and either fails, or as soon as one of its runs
+over-estimates (criterion 2 can then no longer hold, whatever the other cells give: the
+runs still missing are named as not needed); *pending* while a cell lacks the candidate, the
+improved PEBL or a baseline (each missing run is named; a grid run on another data set than
+the candidates' counts as missing). With several candidates, the *chosen* one
 is the accepted candidate of the highest mean ratio, named once no candidate is pending (a
 pending one might still rank above it); none is chosen while one is pending or where none is
 accepted, and then the improved PEBL stays as it is. A baseline whose return is not finite is
@@ -159,13 +161,14 @@ def _cell(
         entry["best_baseline"] = best
         entry["best_return"] = float(present[best]["return_mean"])
     entry["lacking"], entry["not_finite"] = lacking, not_finite
-    entry["scores"] = {}
+    entry["scores"], entry["overestimation"] = {}, {}
     for label in [IMPROVED, *labels]:
         run = improved if label == IMPROVED else ours.get((game, eps, label, seed))
         if run is None:
             if label != IMPROVED:
                 missing[label].append(f"{label} at {where}")
             continue
+        entry["overestimation"][label] = overestimation(run)  # needs no baseline
         if "best_return" in entry:
             entry["scores"][label] = _score(run, entry["best_return"])
     for label in labels:
@@ -173,8 +176,26 @@ def _cell(
     return entry
 
 
+def _over_estimates(label: str, cells: list[dict]) -> list[str]:
+    """Criterion 2's failures among the cells where ``label`` has run."""
+    failed = []
+    for c in cells:
+        over = c.get("overestimation", {}).get(label)
+        if over is not None and not over <= 0.0:  # NaN: no estimate, which fails too
+            where = f"{c['game']} ε = {c['epsilon']:g}"
+            failed.append(
+                f"over-estimation {over:+.2f} > 0 at {where}"
+                if math.isfinite(over)
+                else f"no over-estimation at {where}"
+            )
+    return failed
+
+
 def _verdict(label: str, cells: list[dict], missing: list[str]) -> dict[str, Any]:
     if missing:
+        failed = _over_estimates(label, cells)
+        if failed:  # criterion 2 cannot hold any more: decided without the missing runs
+            return {"verdict": "rejected", "reasons": failed, "not_needed": missing}
         return {"verdict": "pending", "missing": missing}
     undefined = [c for c in cells if not c["best_return"] > 0]
     if undefined:
@@ -188,20 +209,13 @@ def _verdict(label: str, cells: list[dict], missing: list[str]) -> dict[str, Any
     ratio = sum(s["ratio"] for s in ours) / len(ours)
     improved_ratio = sum(s["ratio"] for s in base) / len(base)
     higher = ratio > improved_ratio  # False for a NaN (a return that is not finite)
-    below = [s["overestimation"] <= 0.0 for s in ours]  # False for a missing estimate
+    failed = _over_estimates(label, cells)
     reasons = []
     if not higher:
         reasons.append(f"mean ratio {ratio:.3f} is not above {IMPROVED}'s {improved_ratio:.3f}")
-    for c, ok in zip(cells, below, strict=True):
-        if not ok:
-            over = c["scores"][label]["overestimation"]
-            reasons.append(
-                f"over-estimation {over:+.2f} > 0 at {c['game']} ε = {c['epsilon']:g}"
-                if math.isfinite(over)
-                else f"no over-estimation at {c['game']} ε = {c['epsilon']:g}"
-            )
+    reasons += failed
     return {
-        "verdict": "accepted" if higher and all(below) else "rejected",
+        "verdict": "accepted" if higher and not failed else "rejected",
         "mean_ratio": ratio,
         "improved_mean_ratio": improved_ratio,
         "reasons": reasons,
@@ -245,6 +259,13 @@ def selection_markdown(result: dict, against: Path) -> str:
             continue
         if v["verdict"] == "undecided":
             lines.append(f"- `{label}`: **undecided**: {'; '.join(v['reasons'])}.")
+            continue
+        if "not_needed" in v:
+            lines.append(
+                f"- `{label}`: **{v['verdict']}** before its other cells ran: "
+                f"{'; '.join(v['reasons'])}, so criterion 2 cannot hold; not needed: "
+                f"{'; '.join(v['not_needed'])}."
+            )
             continue
         text = (
             f"- `{label}`: **{v['verdict']}**: mean ratio {v['mean_ratio']:.3f} against "
