@@ -265,23 +265,40 @@ def test_kept_freed_memory_does_not_grow_on_a_loop_of_large_blocks():
 
 
 PRIOR_TABLE = """
-import resource, torch
+import ctypes, torch
 from pebl.speed import keep_freed_memory
 assert keep_freed_memory()
 from pebl.nets.policies import CriticEnsemble
+class MallInfo2(ctypes.Structure):
+    names = "arena ordblks smblks hblks hblkhd usmblks fsmblks uordblks fordblks keepcost"
+    _fields_ = [(name, ctypes.c_size_t) for name in names.split()]
+libc = ctypes.CDLL("libc.so.6")
+libc.mallinfo2.restype = MallInfo2
+def held():  # bytes glibc holds from the system: its heap plus its mmapped blocks
+    info = libc.mallinfo2()
+    return info.arena + info.hblkhd
 torch.manual_seed(0)
 critic = CriticEnsemble(11, 3, (256, 256), critics=2, heads=15, prior_scale=10.0)  # hopper's
-table = critic.prior_table(torch.randn(40_000, 11), torch.rand(40_000, 3) * 2 - 1)
+obs, action = torch.randn(40_000, 11), torch.rand(40_000, 3) * 2 - 1
+before = held()
+table = critic.prior_table(obs, action)
 assert table.shape == (30, 40_000)
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6)
+print((held() - before) / 1e9)
 """
 
 
 @pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="a glibc allocator setting")
 def test_prior_table_over_many_chunks_does_not_fragment_the_heap():
-    """PEBL SAC's prior table, 79 chunks of 512 rows with the freed memory kept: 0.40 GB peak
-    resident. With each chunk's result kept as its own block (then concatenated) the heap grew
-    ~16 MB a chunk: 1.57 GB here, and a 1M-row hopper run was killed at 23 GB."""
+    """PEBL SAC's prior table, 79 chunks of 512 rows with the freed memory kept, must not grow
+    glibc's heap by a chunk's activation (16 MB) a chunk, as it did with each chunk's result kept
+    as its own block and concatenated: a 1M-row hopper run was killed at 23 GB that way.
+
+    The heap's growth is measured (``mallinfo2``), not resident memory, which also counts the
+    libraries (~0.25 GB); resident memory once read 0.91 GB in CI for the in-place table. On the
+    AVX-512 machine the in-place table grew the heap 0.06-0.16 GB (10 runs; as much over 200 000
+    rows: a constant, not a growth per chunk). The concatenated one grew it 1.32-1.34 GB in 2 runs
+    of 15 there and 0.06-0.27 GB in the others; on the AVX2 machine it was measured at 1.57 GB
+    resident (``results/speed/prior_table_heap_2026-12-24_amd_epyc.md``)."""
     import subprocess
     import sys
 
@@ -289,8 +306,8 @@ def test_prior_table_over_many_chunks_does_not_fragment_the_heap():
     out = subprocess.run(
         [sys.executable, "-c", PRIOR_TABLE], capture_output=True, text=True, env=env, check=True
     )
-    peak_gb = float(out.stdout.split()[-1])
-    assert peak_gb < 0.9, f"peak resident {peak_gb:.2f} GB for a 40 000-row prior table"
+    growth_gb = float(out.stdout.split()[-1])
+    assert growth_gb < 0.9, f"the heap grew {growth_gb:.2f} GB for a 40 000-row prior table"
 
 
 def test_precision_auto_picks_bf16_only_where_native(monkeypatch):
