@@ -237,3 +237,18 @@ def test_a_weight_with_a_non_finite_score_is_never_chosen_and_other_ablations_do
     unranked = select_weight(lost)
     assert unranked["status"] == "unranked" and unranked["label"] == "pebl_sac_bc"
     assert "cannot rank" in criteria_markdown_of(lost)
+
+
+def test_a_weight_with_one_development_cell_run_shows_its_score_and_waits_for_the_other():
+    from pebl.experiments.locomotion_criteria import select_weight
+
+    data = dev_rows(expert=80.6, medium=21.1, base_medium=7.5)
+    data.append(weighted(0.1, "w0.1", "hopper", "expert", 0, 30.6))
+    sel = select_weight(data)
+    assert sel["status"] == "alternatives needed"
+    partial = sel["candidates"][1]
+    assert partial["dev"] is None  # not judged until its medium cell runs too
+    assert partial["known"] == {"expert": 30.6, "medium": None, "base_medium": 7.5}
+    text = criteria_markdown_of(data)
+    assert "| 0.1 | `pebl_sac_bc-w0.1` | 30.6 | — | 7.5 | partly run | — |" in text
+    assert "| 1 | — | — | — | — | not run | — |" in text

@@ -83,6 +83,16 @@ def _weights(rows: Iterable[dict]) -> dict[float, str]:
     }
 
 
+def _known(scores: dict, label: str | None) -> dict[str, float | None]:
+    """A candidate's development-cell scores as far as they have run (None: not yet)."""
+    ((task, seed),) = DEV_CELLS
+    return {
+        "expert": scores.get((task, "expert", label), {}).get(seed) if label else None,
+        "medium": scores.get((task, "medium", label), {}).get(seed) if label else None,
+        "base_medium": scores.get((task, "medium", BASE), {}).get(seed),
+    }
+
+
 def _development(scores: dict, label: str) -> dict | None:
     """A candidate's development-cell numbers and targets; None until both of its cells and
     PEBL SAC's medium cell have run."""
@@ -120,7 +130,8 @@ def select_weight(rows: Sequence[dict]) -> dict:
     ``alternatives needed`` (w = 0.4 missed a target; w = 0.1 and 1.0 have not both run),
     ``unranked`` (every weight, or PEBL SAC's medium run, has a non-finite score there), or
     ``chosen``. ``label`` is the run label the tables judge: the chosen one, else the
-    default's. ``candidates``: each known weight's development numbers (None: not run)."""
+    default's. ``candidates``: each known weight's development numbers (``dev``, None until
+    both of its cells have run) and its scores so far (``known``)."""
     scores, weights = _scores(rows), _weights(rows)
     candidates: list[dict[str, Any]] = [
         {"weight": w, "label": weights.get(w), "dev": None}
@@ -128,6 +139,7 @@ def select_weight(rows: Sequence[dict]) -> dict:
     ]
     for c in candidates:
         c["dev"] = _development(scores, c["label"]) if c["label"] else None
+        c["known"] = _known(scores, c["label"])
     default = candidates[0]
     out: dict[str, Any] = {
         "label": default["label"] or VARIANT,
@@ -308,7 +320,13 @@ def selection_markdown(sel: dict) -> list[str]:
         d = c["dev"]
         label = f"`{c['label']}`" if c["label"] else "—"
         if d is None:
-            lines.append(f"| {c['weight']:g} | {label} | — | — | — | not run | — |")
+            known = c.get("known") or {}
+            cells = [known.get(k) for k in ("expert", "medium")]
+            if c["label"] is None or all(x is None for x in cells):
+                lines.append(f"| {c['weight']:g} | {label} | — | — | — | not run | — |")
+                continue
+            shown = ["—" if x is None else f"{x:.1f}" for x in (*cells, known.get("base_medium"))]
+            lines.append(f"| {c['weight']:g} | {label} | {' | '.join(shown)} | partly run | — |")
             continue
         lines.append(
             f"| {c['weight']:g} | {label} | {d['expert']:.1f} | {d['medium']:.1f} | "
