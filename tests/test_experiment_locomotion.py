@@ -1,6 +1,7 @@
 """The locomotion grid (thesis Table 7.2) end to end at the 'tiny' profile."""
 
 import json
+import re
 
 import torch
 
@@ -81,7 +82,11 @@ def test_tiny_locomotion_grid_runs_resumes_and_aggregates(tmp_path):
         "| hopper-expert PEBL SAC+BC [w0.1] | 1 | 40 |"
         in (tmp_path / "results" / "pessimism.md").read_text()
     )
-    assert "| 0.1 | `pebl_sac_bc-w0.1` | — |" in (tmp_path / "results" / "criteria.md").read_text()
+    criteria_text = (tmp_path / "results" / "criteria.md").read_text()
+    # its expert cell has run, its medium cell (and PEBL SAC's) not: shown, not yet ranked
+    assert re.search(
+        r"\| 0\.1 \| `pebl_sac_bc-w0\.1` \| -?[\d.]+ \| — \| — \| partly run \|", criteria_text
+    )
     assert main([*args, "--tag", "w0.1", "--set", "bc_weight=-1"]) == 2  # refused before work
 
 
