@@ -252,3 +252,9 @@ def test_a_weight_with_one_development_cell_run_shows_its_score_and_waits_for_th
     text = criteria_markdown_of(data)
     assert "| 0.1 | `pebl_sac_bc-w0.1` | 30.6 | — | 7.5 | partly run | — |" in text
     assert "| 1 | — | — | — | — | not run | — |" in text
+    # both of a weight's cells run but PEBL SAC's medium cell not: shown, waiting for it
+    no_base = [r for r in data if not (r["algo"] == "pebl_sac" and r["kind"] == "medium")]
+    no_base.append(weighted(0.1, "w0.1", "hopper", "medium", 0, 9.6))
+    waiting = criteria_markdown_of(no_base)
+    row = "| 0.1 | `pebl_sac_bc-w0.1` | 30.6 | 9.6 | — | waits for PEBL SAC's medium run |"
+    assert row in waiting

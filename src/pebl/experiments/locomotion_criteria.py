@@ -326,7 +326,8 @@ def selection_markdown(sel: dict) -> list[str]:
                 lines.append(f"| {c['weight']:g} | {label} | — | — | — | not run | — |")
                 continue
             shown = ["—" if x is None else f"{x:.1f}" for x in (*cells, known.get("base_medium"))]
-            lines.append(f"| {c['weight']:g} | {label} | {' | '.join(shown)} | partly run | — |")
+            state = "partly run" if None in cells else "waits for PEBL SAC's medium run"
+            lines.append(f"| {c['weight']:g} | {label} | {' | '.join(shown)} | {state} | — |")
             continue
         lines.append(
             f"| {c['weight']:g} | {label} | {d['expert']:.1f} | {d['medium']:.1f} | "
