@@ -93,13 +93,10 @@ def _known(scores: dict, label: str | None) -> dict[str, float | None]:
     }
 
 
-def _development(scores: dict, label: str) -> dict | None:
-    """A candidate's development-cell numbers and targets; None until both of its cells and
-    PEBL SAC's medium cell have run."""
-    ((task, seed),) = DEV_CELLS
-    expert = scores.get((task, "expert", label), {}).get(seed)
-    medium = scores.get((task, "medium", label), {}).get(seed)
-    base = scores.get((task, "medium", BASE), {}).get(seed)
+def _development(known: dict[str, float | None]) -> dict | None:
+    """A candidate's development-cell numbers and targets from its scores so far
+    (:func:`_known`); None until both of its cells and PEBL SAC's medium cell have run."""
+    expert, medium, base = known["expert"], known["medium"], known["base_medium"]
     if expert is None or medium is None or base is None:
         return None
     if not all(math.isfinite(x) for x in (expert, medium, base)):
@@ -138,8 +135,8 @@ def select_weight(rows: Sequence[dict]) -> dict:
         for w in (DEFAULT_WEIGHT, *ALTERNATIVE_WEIGHTS)
     ]
     for c in candidates:
-        c["dev"] = _development(scores, c["label"]) if c["label"] else None
         c["known"] = _known(scores, c["label"])
+        c["dev"] = _development(c["known"])
     default = candidates[0]
     out: dict[str, Any] = {
         "label": default["label"] or VARIANT,
@@ -320,12 +317,12 @@ def selection_markdown(sel: dict) -> list[str]:
         d = c["dev"]
         label = f"`{c['label']}`" if c["label"] else "—"
         if d is None:
-            known = c.get("known") or {}
-            cells = [known.get(k) for k in ("expert", "medium")]
-            if c["label"] is None or all(x is None for x in cells):
+            known = c["known"]
+            cells = [known["expert"], known["medium"]]
+            if all(x is None for x in cells):  # also where no run has this weight's label
                 lines.append(f"| {c['weight']:g} | {label} | — | — | — | not run | — |")
                 continue
-            shown = ["—" if x is None else f"{x:.1f}" for x in (*cells, known.get("base_medium"))]
+            shown = ["—" if x is None else f"{x:.1f}" for x in (*cells, known["base_medium"])]
             state = "partly run" if None in cells else "waits for PEBL SAC's medium run"
             lines.append(f"| {c['weight']:g} | {label} | {' | '.join(shown)} | {state} | — |")
             continue
