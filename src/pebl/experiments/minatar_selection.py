@@ -74,10 +74,10 @@ def _data(result: dict) -> tuple[Any, Any, Any]:
     return d.get("name"), d.get("size"), d.get("seed")
 
 
-def _score(result: dict, best: float) -> dict[str, float]:
+def _score(result: dict, best: float, over: float) -> dict[str, float]:
     ret = float(result["return_mean"])
     ratio = ret / best if best > 0 else float("nan")
-    return {"return": ret, "ratio": ratio, "overestimation": overestimation(result)}
+    return {"return": ret, "ratio": ratio, "overestimation": over}
 
 
 def select(
@@ -168,9 +168,9 @@ def _cell(
             if label != IMPROVED:
                 missing[label].append(f"{label} at {where}")
             continue
-        entry["overestimation"][label] = overestimation(run)  # needs no baseline
+        over = entry["overestimation"][label] = overestimation(run)  # needs no baseline
         if "best_return" in entry:
-            entry["scores"][label] = _score(run, entry["best_return"])
+            entry["scores"][label] = _score(run, entry["best_return"], over)
     for label in labels:
         missing[label] += [f"{b} at {where}" for b in entry["lacking"]]
     return entry

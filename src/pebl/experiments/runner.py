@@ -130,11 +130,16 @@ def _run_rates(
     """Median wall time per gradient step of each algorithm over the result files ``paths``
     (:func:`_per_step_times`), and whether it is of CPU model ``cpu``'s runs: with ``cpu``, an
     algorithm's runs on that CPU alone where it has any (machines differ by ~2x)."""
+    return _median_rates(_per_step_times(paths, identified), cpu)
+
+
+def _median_rates(runs: Iterable[_RunTime], cpu: str | None) -> dict[str, tuple[float, bool]]:
+    """:func:`_run_rates` over runs already read."""
     import statistics
 
     here: dict[str, list[float]] = {}
     anywhere: dict[str, list[float]] = {}
-    for run in _per_step_times(paths, identified):
+    for run in runs:
         anywhere.setdefault(run.algo, []).append(run.per_step)
         if cpu is not None and run.cpu == cpu:
             here.setdefault(run.algo, []).append(run.per_step)
@@ -143,26 +148,37 @@ def _run_rates(
     }
 
 
-def seconds_per_step_at_length(name: str, cpu: str | None) -> dict[tuple[str, int, str], float]:
+def _grid_runs(name: str) -> list[_RunTime]:
+    """The run results committed under ``results/<name>/<profile>/runs/``."""
+    return list(_per_step_times(Path("results", name).glob("*/runs/*.json")))
+
+
+def seconds_per_step_at_length(
+    name: str, cpu: str | None, runs: Sequence[_RunTime] | None = None
+) -> dict[tuple[str, int, str], float]:
     """Median wall time per gradient step of each (algorithm, gradient steps, precision) over
     CPU model ``cpu``'s result files under ``results/<name>/``: a run of the planned length
     shares its profile's per-step costs (evaluations, data set, the profile's settings such as
     the MinAtar 75k profiles' ``cache_target``), which a run of another length does not, and
-    bf16 runs PEBL's updates ~2.4x faster than float32 where it is native."""
+    bf16 runs PEBL's updates ~2.4x faster than float32 where it is native. ``runs``: those
+    files already read (:func:`_grid_runs`)."""
     import statistics
 
     times: dict[tuple[str, int, str], list[float]] = {}
-    for run in _per_step_times(Path("results", name).glob("*/runs/*.json")):
+    for run in _grid_runs(name) if runs is None else runs:
         if cpu is not None and run.cpu == cpu:
             times.setdefault((run.algo, run.steps, run.precision), []).append(run.per_step)
     return {key: statistics.median(t) for key, t in times.items()}
 
 
-def seconds_per_step(name: str, cpu: str | None = None) -> dict[str, float]:
+def seconds_per_step(
+    name: str, cpu: str | None = None, runs: Sequence[_RunTime] | None = None
+) -> dict[str, float]:
     """Median wall time per gradient step of each algorithm over the result files committed
     under ``results/<name>/`` (every profile: the estimate of a new grid's time). With ``cpu``,
-    an algorithm's runs on that CPU model alone where it has any (machines differ by ~2x)."""
-    rates = _run_rates(Path("results", name).glob("*/runs/*.json"), cpu)
+    an algorithm's runs on that CPU model alone where it has any (machines differ by ~2x).
+    ``runs``: those files already read (:func:`_grid_runs`)."""
+    rates = _median_rates(_grid_runs(name) if runs is None else runs, cpu)
     return {algo: rate for algo, (rate, _) in rates.items()}
 
 
@@ -219,14 +235,15 @@ def estimate(name: str, runs: Sequence[PlannedRun]) -> PlanEstimate:
     """The estimate :func:`describe_plan` prints (its docstring says how it is made)."""
     from pebl.provenance import cpu_model
 
-    rates = seconds_per_step(name, cpu_model())
+    cpu, done = cpu_model(), _grid_runs(name)  # the grid's result files, read once
+    rates = seconds_per_step(name, cpu, done)
     state = {run: run.finished() for run in runs}
     left = [run for run in runs if state[run] is None]
     again = sum(state[run] is False for run in runs)  # re-evaluated only: minutes, not counted
     started = {run: step for run in left if (step := run.started_step()) > 0}
     assumed, guessed = [], {}
     unrated = sorted({run.algo for run in left if run.algo not in rates})
-    elsewhere = rates_elsewhere(name, cpu_model()) if unrated else {}
+    elsewhere = rates_elsewhere(name, cpu) if unrated else {}
     for algo in unrated:
         other = stand_in(algo, rates)
         if other is not None:
@@ -239,7 +256,7 @@ def estimate(name: str, runs: Sequence[PlannedRun]) -> PlanEstimate:
             guessed[algo] = FALLBACK_SECONDS_PER_STEP
             assumed.append(f"{algo} not run yet: {FALLBACK_SECONDS_PER_STEP} s a step assumed")
     rate = {**rates, **guessed}
-    at_length = seconds_per_step_at_length(name, cpu_model())
+    at_length = seconds_per_step_at_length(name, cpu, done)
 
     def per_step(run: PlannedRun) -> float:
         """This CPU's runs of the same algorithm and length in the run's precision, else of a
