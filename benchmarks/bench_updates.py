@@ -1,7 +1,8 @@
 """Gradient updates per second of pebl's algorithms, beside the machine's matmul rate.
 
     python benchmarks/bench_updates.py [--seconds 5] [--rounds 5] [--threads N] [--device cpu]
-                                       [--only pebl_sac,...] [--options float32,compile,...]
+                                       [--only pebl_sac,...] [--shapes hopper,...]
+                                       [--options float32,compile,...] [--pause PID,...]
 
 Every case (algorithm x speed option) is built and compiled first; then ``--rounds`` interleaved
 rounds each measure the float32 and bfloat16 matmul rates and time every case (median of its
@@ -29,7 +30,7 @@ from statistics import median
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from common import ALLOCATOR_TUNED, count_flops, matmul_rate, time_per_call  # noqa: E402
+from common import ALLOCATOR_TUNED, count_flops, matmul_rate, paused, time_per_call  # noqa: E402
 
 from pebl import algos  # noqa: E402
 from pebl.data import Batch, Transitions  # noqa: E402
@@ -204,10 +205,17 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--json", default=None, help="also write the rows to this file")
     parser.add_argument("--only", default=None, help="comma-separated algorithm names")
+    parser.add_argument("--shapes", default=None, help=f"comma-separated, of {', '.join(SHAPES)}")
     parser.add_argument(
         "--options",
         default=",".join(OPTIONS),
         help="speed options (BC and Gaussian BC: float32 only)",
+    )
+    parser.add_argument(
+        "--pause",
+        default="",
+        metavar="PID,...",
+        help="processes (training jobs) to stop with SIGSTOP during the timed rounds only",
     )
     args = parser.parse_args()
     start = time.perf_counter()
@@ -232,19 +240,27 @@ def main() -> None:
         ("sac", "maze2d", {}),
         ("cql", "maze2d", {}),
         ("bcq_vae", "maze2d", {}),
+        # Table 7.2's baselines at a locomotion task's shapes
+        ("sac", "hopper", {}),
+        ("cql", "hopper", {}),
+        ("bcq_vae", "hopper", {}),
+        ("bc_gaussian", "hopper", {}),
     ]:
         opts = options if name in ACCELERATED else [x for x in options if x == "float32"]
         cases += [(name, shape, o, opt) for opt in opts]
     if args.only:
         cases = [c for c in cases if c[0] in args.only.split(",")]
+    if args.shapes:
+        cases = [c for c in cases if c[1] in args.shapes.split(",")]
     built = [Case(name, shape, o, opt, args.device) for name, shape, o, opt in cases]
     rates32: list[float] = []
     rates16: list[float] = []
-    for _ in range(args.rounds):  # interleaved: every case and both rates in every round
-        rates32.append(matmul_rate(torch.float32, seconds=0.5, device=args.device))
-        rates16.append(matmul_rate(torch.bfloat16, seconds=0.5, device=args.device))
-        for case in built:
-            case.time_round(args.seconds / args.rounds, args.device)
+    with paused([int(p) for p in args.pause.split(",") if p]):
+        for _ in range(args.rounds):  # interleaved: every case and both rates in every round
+            rates32.append(matmul_rate(torch.float32, seconds=0.5, device=args.device))
+            rates16.append(matmul_rate(torch.bfloat16, seconds=0.5, device=args.device))
+            for case in built:
+                case.time_round(args.seconds / args.rounds, args.device)
     rows = [summarise(case, rates32, rates16) for case in built]
     rate32, rate16 = median(rates32), median(rates16)
     print(f"machine: {machine_info(args.device)}")
@@ -291,6 +307,7 @@ def main() -> None:
                     "allocator_tuned": ALLOCATOR_TUNED,
                     "seconds": args.seconds,
                     "command": " ".join(sys.argv),
+                    "paused_during_timing": args.pause or None,
                     "finished": time.strftime("%Y-%m-%d %H:%M:%S"),
                     "wall_time_s": time.perf_counter() - start,
                 },

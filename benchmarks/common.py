@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
@@ -14,6 +16,24 @@ from pebl.speed import keep_freed_memory
 # Benchmarks measure what training does: pebl.train keeps freed memory in the heap
 # (pebl.speed.keep_freed_memory). PEBL_DEFAULT_MALLOC=1 measures glibc's default instead.
 ALLOCATOR_TUNED = os.environ.get("PEBL_DEFAULT_MALLOC") != "1" and keep_freed_memory()
+
+
+@contextlib.contextmanager
+def paused(pids: Sequence[int]) -> Iterator[None]:
+    """Other processes (this machine's training jobs) stopped with SIGSTOP for the block and
+    continued after it, also when the block fails: the timed part of a benchmark runs alone,
+    while its building and compiling run beside them."""
+    stopped = []
+    try:
+        for pid in pids:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGSTOP)
+                stopped.append(pid)
+        yield
+    finally:
+        for pid in stopped:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGCONT)
 
 
 def matmul_rate(
