@@ -2,6 +2,7 @@
 
     python benchmarks/profile_update.py [--algo pebl_sac] [--shape maze2d] [--option compile+bf16]
                                         [--updates 20] [--threads N] [--rows 25] [--kernels]
+                                        [--pause PID,...]
 
 Same fixed batch and construction as ``bench_updates.py`` (its ``--only``/``--options`` names).
 Prints the ops sorted by self CPU time, with their share of the profiled total and ms per update.
@@ -21,6 +22,7 @@ from torch.profiler import ProfilerActivity, profile
 
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_updates import OPTIONS, SHAPES, build_case  # noqa: E402
+from common import paused  # noqa: E402
 
 from pebl import algos  # noqa: E402
 from pebl.config import parse_assignments, with_overrides  # noqa: E402
@@ -44,6 +46,12 @@ def main() -> None:
     parser.add_argument(
         "--kernels", action="store_true", help="one row per fused kernel, matmuls split by shapes"
     )
+    parser.add_argument(
+        "--pause",
+        default="",
+        metavar="PID,...",
+        help="processes (training jobs) to stop with SIGSTOP while the profile runs",
+    )
     args = parser.parse_args()
     if args.kernels:
         import torch._inductor.config as inductor_config
@@ -60,7 +68,11 @@ def main() -> None:
     algo.set_speed(OPTIONS[args.option])
     for _ in range(5):  # compilation and warm-up outside the profile
         algo.update(batch)
-    with profile(activities=[ProfilerActivity.CPU], record_shapes=args.kernels) as prof:
+    pids = [int(p) for p in args.pause.split(",") if p]
+    with (
+        paused(pids),
+        profile(activities=[ProfilerActivity.CPU], record_shapes=args.kernels) as prof,
+    ):
         for _ in range(args.updates):
             algo.update(batch)
     events = prof.key_averages(group_by_input_shape=args.kernels)
@@ -73,7 +85,7 @@ def main() -> None:
     for e in sorted(events, key=lambda e: -e.self_cpu_time_total)[: args.rows]:
         ms = e.self_cpu_time_total / 1e3 / args.updates
         name = e.key
-        if args.kernels and name in ("aten::bmm", "aten::mm", "aten::addmm"):
+        if args.kernels and name in ("aten::bmm", "aten::mm", "aten::addmm", "aten::copy_"):
             name += " " + "x".join(str(list(sh)) for sh in e.input_shapes[:2])
         print(
             f"{name[:60]:<60} {e.self_cpu_time_total / total:>7.1%} {ms:>10.2f} "
