@@ -312,6 +312,8 @@ def test_the_time_estimate_prefers_runs_of_the_planned_length(tmp_path, monkeypa
         assert plan.hours == pytest.approx(per_step * steps / 3600), (algo, steps)
         named = "pebl_ddqn not run at 9000 steps here: pebl_ddqn_support's rate assumed"
         assert (named in plan.assumed) == (algo == "pebl_ddqn" and steps == 9000)
+        fallback = "pebl_ddqn not run in bf16 at 1000 steps here: its float32 rate"
+        assert (fallback in plan.assumed) == (precision == "bf16" and steps == 1000)
 
 
 def test_the_time_estimate_needs_no_results_folder(tmp_path, monkeypatch):

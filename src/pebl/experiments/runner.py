@@ -261,7 +261,8 @@ def estimate(name: str, runs: Sequence[PlannedRun]) -> PlanEstimate:
     def per_step(run: PlannedRun) -> float:
         """This CPU's runs of the same algorithm and length in the run's precision, else of a
         same-class algorithm (a named variant, the same update) there; then the same in any
-        precision (the slower one where both ran); else the algorithm's rate."""
+        precision (the slower one where both ran, named in ``assumed``); else the algorithm's
+        rate."""
         precision = run.precision or "float32"
         for same_precision in (True, False):
             there = {
@@ -277,7 +278,12 @@ def estimate(name: str, runs: Sequence[PlannedRun]) -> PlanEstimate:
                 note = f"{run.algo} not run at {run.steps} steps here: {other}'s rate assumed"
                 if note not in assumed:
                     assumed.append(note)
-            return max(t for (a, _), t in there.items() if a == other)
+            used, t = max(((p, t) for (a, p), t in there.items() if a == other), key=lambda x: x[1])
+            if used != precision:
+                note = f"{other} not run in {precision} at {run.steps} steps here: its {used} rate"
+                if note not in assumed:
+                    assumed.append(note)
+            return t
         return rate[run.algo]
 
     hours = sum(per_step(run) * (run.steps - started.get(run, 0)) for run in left) / 3600
