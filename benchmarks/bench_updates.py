@@ -30,7 +30,14 @@ from statistics import median
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from common import ALLOCATOR_TUNED, count_flops, matmul_rate, paused, time_per_call  # noqa: E402
+from common import (  # noqa: E402
+    ALLOCATOR_TUNED,
+    add_pause_argument,
+    count_flops,
+    matmul_rate,
+    paused,
+    time_per_call,
+)
 
 from pebl import algos  # noqa: E402
 from pebl.data import Batch, Transitions  # noqa: E402
@@ -211,12 +218,7 @@ def main() -> None:
         default=",".join(OPTIONS),
         help="speed options (BC and Gaussian BC: float32 only)",
     )
-    parser.add_argument(
-        "--pause",
-        default="",
-        metavar="PID,...",
-        help="processes (training jobs) to stop with SIGSTOP during the timed rounds only",
-    )
+    add_pause_argument(parser, "during the timed rounds only")
     args = parser.parse_args()
     start = time.perf_counter()
     if args.threads:
@@ -255,7 +257,7 @@ def main() -> None:
     built = [Case(name, shape, o, opt, args.device) for name, shape, o, opt in cases]
     rates32: list[float] = []
     rates16: list[float] = []
-    with paused([int(p) for p in args.pause.split(",") if p]):
+    with paused(args.pause):
         for _ in range(args.rounds):  # interleaved: every case and both rates in every round
             rates32.append(matmul_rate(torch.float32, seconds=0.5, device=args.device))
             rates16.append(matmul_rate(torch.bfloat16, seconds=0.5, device=args.device))

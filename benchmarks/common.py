@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import os
 import signal
@@ -16,6 +17,17 @@ from pebl.speed import keep_freed_memory
 # Benchmarks measure what training does: pebl.train keeps freed memory in the heap
 # (pebl.speed.keep_freed_memory). PEBL_DEFAULT_MALLOC=1 measures glibc's default instead.
 ALLOCATOR_TUNED = os.environ.get("PEBL_DEFAULT_MALLOC") != "1" and keep_freed_memory()
+
+
+def add_pause_argument(parser: argparse.ArgumentParser, during: str) -> None:
+    """``--pause PID,...``: the processes :func:`paused` stops ``during`` the named part."""
+    parser.add_argument(
+        "--pause",
+        type=lambda text: [int(pid) for pid in text.split(",") if pid],
+        default=[],
+        metavar="PID,...",
+        help=f"processes (training jobs) to stop with SIGSTOP {during}",
+    )
 
 
 @contextlib.contextmanager

@@ -22,7 +22,7 @@ from torch.profiler import ProfilerActivity, profile
 
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_updates import OPTIONS, SHAPES, build_case  # noqa: E402
-from common import paused  # noqa: E402
+from common import add_pause_argument, paused  # noqa: E402
 
 from pebl import algos  # noqa: E402
 from pebl.config import parse_assignments, with_overrides  # noqa: E402
@@ -46,12 +46,7 @@ def main() -> None:
     parser.add_argument(
         "--kernels", action="store_true", help="one row per fused kernel, matmuls split by shapes"
     )
-    parser.add_argument(
-        "--pause",
-        default="",
-        metavar="PID,...",
-        help="processes (training jobs) to stop with SIGSTOP while the profile runs",
-    )
+    add_pause_argument(parser, "while the profile runs")
     args = parser.parse_args()
     if args.kernels:
         import torch._inductor.config as inductor_config
@@ -68,9 +63,8 @@ def main() -> None:
     algo.set_speed(OPTIONS[args.option])
     for _ in range(5):  # compilation and warm-up outside the profile
         algo.update(batch)
-    pids = [int(p) for p in args.pause.split(",") if p]
     with (
-        paused(pids),
+        paused(args.pause),
         profile(activities=[ProfilerActivity.CPU], record_shapes=args.kernels) as prof,
     ):
         for _ in range(args.updates):

@@ -258,6 +258,10 @@ def estimate(name: str, runs: Sequence[PlannedRun]) -> PlanEstimate:
     rate = {**rates, **guessed}
     at_length = seconds_per_step_at_length(name, cpu, done)
 
+    def say(note: str) -> None:
+        if note not in assumed:
+            assumed.append(note)
+
     def per_step(run: PlannedRun) -> float:
         """This CPU's runs of the same algorithm and length in the run's precision, else of a
         same-class algorithm (a named variant, the same update) there; then the same in any
@@ -275,14 +279,10 @@ def estimate(name: str, runs: Sequence[PlannedRun]) -> PlanEstimate:
             if other is None:
                 continue
             if other != run.algo:
-                note = f"{run.algo} not run at {run.steps} steps here: {other}'s rate assumed"
-                if note not in assumed:
-                    assumed.append(note)
+                say(f"{run.algo} not run at {run.steps} steps here: {other}'s rate assumed")
             used, t = max(((p, t) for (a, p), t in there.items() if a == other), key=lambda x: x[1])
             if used != precision:
-                note = f"{other} not run in {precision} at {run.steps} steps here: its {used} rate"
-                if note not in assumed:
-                    assumed.append(note)
+                say(f"{other} not run in {precision} at {run.steps} steps here: its {used} rate")
             return t
         return rate[run.algo]
 
