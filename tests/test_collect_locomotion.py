@@ -427,6 +427,42 @@ def test_medium_replay_regenerates_from_the_committed_log_prefix(tmp_path):
         generate_locomotion("hopper-medium-replay", 0, tmp_path, progress=False)
 
 
+def test_a_long_log_prefix_is_committed_in_parts(tmp_path, monkeypatch):
+    """A log prefix whose actions pass LOG_PART_BYTES goes to part files (each under the
+    limit) beside medium_replay.npz; medium-replay regenerates from them exactly, a missing
+    part is a one-line error, and a shorter rewrite leaves no stale part behind."""
+    from pebl.collect.locomotion import generate_locomotion
+    from pebl.collect.sac_online import read_action_log, save_policy, write_medium_replay_log
+    from pebl.nets.policies import SquashedGaussianActor
+
+    train_online_sac(TINY, tmp_path, progress=False)
+    actor = SquashedGaussianActor(11, 3, (16, 16), "relu")
+    save_policy(tmp_path / "medium.pt", actor.state_dict(), TINY, {"step": 600})
+    (tmp_path / "medium.json").write_text(json.dumps({"step": 600}))
+    full = generate_locomotion("hopper-medium-replay", 0, tmp_path, progress=False)
+    with np.load(tmp_path / "trajectory.npz") as log:
+        expected = log["actions"][:600]
+    monkeypatch.setattr(sac_online, "LOG_PART_BYTES", 1200)  # 100 actions of 3 floats a part
+    log = write_medium_replay_log(tmp_path)
+    parts = sorted(tmp_path.glob("medium_replay.part*.npz"))
+    assert [p.name for p in parts] == [f"medium_replay.part{i:02d}.npz" for i in range(6)]
+    with np.load(log) as header:
+        assert "actions" not in header.files and int(header["action_parts"]) == 6
+    assert np.array_equal(read_action_log(log)[0], expected)
+    (tmp_path / "trajectory.npz").rename(tmp_path / "kept.npz")
+    again = generate_locomotion("hopper-medium-replay", 0, tmp_path, progress=False)
+    assert torch.equal(full.observations, again.observations)
+    assert torch.equal(full.actions, again.actions) and torch.equal(full.rewards, again.rewards)
+    parts[2].unlink()
+    with pytest.raises(PeblError, match=r"medium_replay.part02.npz: part 3 of 6 of the action"):
+        generate_locomotion("hopper-medium-replay", 0, tmp_path, progress=False)
+    (tmp_path / "kept.npz").rename(tmp_path / "trajectory.npz")
+    monkeypatch.setattr(sac_online, "LOG_PART_BYTES", 3600)  # 300 actions a part: two parts
+    write_medium_replay_log(tmp_path)
+    assert len(list(tmp_path.glob("medium_replay.part*.npz"))) == 2
+    assert np.array_equal(read_action_log(log)[0], expected)
+
+
 def _killed_late(tmp_path, monkeypatch, run):
     """A TINY run killed at its last evaluation (step 900), its checkpoint at the first
     episode end from step 600 on; then its action log is lost, as with the machine."""

@@ -6,7 +6,8 @@ Ids ``mujoco:<task>-<kind>``, task in halfcheetah / hopper / walker2d, kind:
 * ``medium``: the medium policy (a snapshot at about a third of the expert's return), sampled;
 * ``expert``: the chosen expert (the best of the run's late actors), sampled;
 * ``medium-replay``: the SAC run's own transitions up to the medium snapshot, replayed from its
-  committed action-log prefix (``medium_replay.npz``; else the run's whole ``trajectory.npz``)
+  committed action-log prefix (``medium_replay.npz``, with its ``.partNN.npz`` files where it is
+  long; else the run's whole ``trajectory.npz``)
   in collection order, incomplete last episode dropped.
 
 The sampled kinds roll 1M transitions (``size``) of complete episodes: episodes of at most 1000
@@ -32,6 +33,7 @@ from tqdm import tqdm
 from pebl.collect.sac_online import (
     ReplayBuffer,
     load_actor,
+    read_action_log,
     rebuild_medium_replay_log,
     replay_trajectory,
 )
@@ -161,12 +163,7 @@ def medium_replay(run_dir: Path, task: str, medium_step: int) -> dict[str, np.nd
             f"{run_dir}: no medium_replay.npz, trajectory.npz or state.pt (the SAC run's "
             "action log, which medium-replay is replayed from, or its checkpoint)"
         )
-    try:
-        with np.load(log_path, allow_pickle=False) as log:
-            actions, seeds = log["actions"], log["seeds"]
-            logged = log["episode_returns"] if "episode_returns" in log.files else None
-    except (KeyError, OSError, ValueError, EOFError) as exc:
-        raise PeblError(f"{log_path}: not an action log ({str(exc)[:120]})") from None
+    actions, seeds, logged = read_action_log(log_path)
     if len(actions) < medium_step:
         raise PeblError(
             f"{log_path}: {len(actions)} logged steps, fewer than the medium "
