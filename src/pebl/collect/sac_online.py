@@ -867,16 +867,16 @@ def save_action_log(
     for i, part in enumerate(parts):
         with atomic_path(part) as tmp, tmp.open("wb") as f:
             np.savez_compressed(f, actions=actions[i * rows : (i + 1) * rows])
-    inline = {"actions": actions} if count == 0 else {}
+    arrays: dict[str, np.ndarray] = {
+        "seeds": seeds,
+        "episode_returns": episode_returns,
+        "action_parts": np.asarray(count, dtype=np.int64),
+        "action_steps": np.asarray(len(actions), dtype=np.int64),
+    }
+    if count == 0:
+        arrays["actions"] = actions
     with atomic_path(path) as tmp, tmp.open("wb") as f:
-        np.savez_compressed(
-            f,
-            seeds=seeds,
-            episode_returns=episode_returns,
-            action_parts=np.int64(count),
-            action_steps=np.int64(len(actions)),
-            **inline,
-        )
+        np.savez_compressed(f, allow_pickle=False, **arrays)
     for stale in set(path.parent.glob(f"{path.stem}.part*.npz")) - set(parts):
         stale.unlink()  # a part of an earlier, longer write
     return [*parts, path]
