@@ -463,6 +463,34 @@ def test_a_long_log_prefix_is_committed_in_parts(tmp_path, monkeypatch):
     assert np.array_equal(read_action_log(log)[0], expected)
 
 
+def test_a_long_run_log_is_written_in_parts_and_resumes_from_them(tmp_path, monkeypatch):
+    """A run's action log longer than LOG_PART_BYTES is written as trajectory.npz plus part
+    files (each under the limit, so the whole log can be committed); a run killed and resumed
+    from them ends bit for bit as a straight run, and a later checkpoint leaves the full parts
+    it already wrote untouched."""
+    from pebl.collect.sac_online import read_action_log
+
+    monkeypatch.setattr(sac_online, "LOG_PART_BYTES", 1200)  # 100 actions of 3 floats a part
+    straight = train_online_sac(TINY, tmp_path / "a", progress=False)
+    run = tmp_path / "b"
+    step = _kill_at_evaluation(TINY, run, monkeypatch, 600)
+    parts = sorted(run.glob("trajectory.part*.npz"))
+    assert len(parts) == -(-step // 100) and all(p.stat().st_size < 4096 for p in parts)
+    first = parts[0].stat().st_mtime_ns
+    resumed = train_online_sac(TINY, run, progress=False)
+    assert parts[0].stat().st_mtime_ns == first  # a full part is not written again
+    a, b = load_torch(straight), load_torch(resumed)
+    for key in a["actor"]:
+        assert torch.equal(a["actor"][key], b["actor"][key]), key
+    (la, xa), (lb, xb) = (read_action_log(tmp_path / d / "trajectory.npz") for d in "ab")
+    assert np.array_equal(la, lb) and len(la) == TINY.total_steps
+    assert np.array_equal(xa["seeds"], xb["seeds"]) and xa["reward_sum"] == xb["reward_sum"]
+    (run / "trajectory.part03.npz").unlink()
+    (run / "expert.pt").unlink()  # a run not yet finished reads its log again
+    with pytest.raises(PeblError, match="part 4 of 9 of the action log trajectory.npz"):
+        train_online_sac(TINY, run, progress=False)
+
+
 def _killed_late(tmp_path, monkeypatch, run):
     """A TINY run killed at its last evaluation (step 900), its checkpoint at the first
     episode end from step 600 on; then its action log is lost, as with the machine."""
@@ -579,7 +607,7 @@ def test_a_rerun_ending_with_another_actor_than_the_medium_snapshot_is_refused(
 def test_medium_replay_without_any_action_log_reruns_the_start_from_the_checkpoint(
     tmp_path, monkeypatch
 ):
-    """A clean checkout has neither log (both are data kept out of git): medium-replay then
+    """A checkout without either log (a run whose logs were not committed): medium-replay then
     rebuilds the prefix by rerunning the run's start with the configuration and speed options
     its checkpoint and history record, and replays the same transitions as from the log."""
     from pebl.collect.locomotion import generate_locomotion

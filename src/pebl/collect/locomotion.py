@@ -163,7 +163,8 @@ def medium_replay(run_dir: Path, task: str, medium_step: int) -> dict[str, np.nd
             f"{run_dir}: no medium_replay.npz, trajectory.npz or state.pt (the SAC run's "
             "action log, which medium-replay is replayed from, or its checkpoint)"
         )
-    actions, seeds, logged = read_action_log(log_path)
+    actions, arrays = read_action_log(log_path)
+    seeds, logged = arrays["seeds"], arrays.get("episode_returns")
     if len(actions) < medium_step:
         raise PeblError(
             f"{log_path}: {len(actions)} logged steps, fewer than the medium "
