@@ -900,11 +900,10 @@ def read_action_log(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     try:
         with np.load(path, allow_pickle=False) as log:
             arrays = {k: log[k] for k in log.files}
-        arrays["seeds"]  # noqa: B018 (every log has them)
-    except KeyError as exc:
-        raise PeblError(f"{path}: no array {exc} in the action log") from None
     except (OSError, ValueError, EOFError) as exc:
         raise PeblError(f"{path}: not an action log ({str(exc)[:120]})") from None
+    if "seeds" not in arrays:  # every log has the episodes' reset seeds
+        raise PeblError(f"{path}: no array 'seeds' in the action log")
     if "actions" in arrays:
         return arrays.pop("actions"), arrays
     try:
