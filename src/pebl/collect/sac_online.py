@@ -70,8 +70,9 @@ KIND = "pebl-sac-online"
 CANDIDATES_FROM = 0.8  # the actors evaluated in the last 20 % of the run are expert candidates
 SELECT_EPISODES = 50  # fresh evaluation episodes per candidate when choosing the expert
 SELECT_SEED = 2_000_000_000  # their reset seeds (training evaluations use 1_000_000 + step)
-# A committed action-log prefix longer than this (raw bytes of its actions) is stored in parts:
-# every committed file stays under 4 MiB, which public repository snapshots still carry.
+# An action log (the run's whole log or the medium-replay prefix) whose actions take more raw
+# bytes than this is stored in parts: every committed file stays under 4 MiB, which public
+# repository snapshots still carry.
 LOG_PART_BYTES = 3 * 1024 * 1024
 
 
