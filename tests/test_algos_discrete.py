@@ -4,6 +4,7 @@ import math
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 from pebl.algos.base import masked_ensemble_loss
 from pebl.algos.bc import BC, BCConfig
@@ -540,3 +541,162 @@ def test_pebl_cql_refuses_a_negative_weight():
 
     with pytest.raises(PeblError, match="cql_alpha"):
         PeblDDQN(OBS, 6, PeblDDQNConfig(cql_alpha=-0.1))
+
+
+# ------------------------------------------------------- PEBL DDQN: G on its own, stopped early
+def _own(**kw):
+    from pebl.algos.pebl_ddqn import PeblDDQNSupportConfig
+
+    base = {"heads": 3, "hidden": (16,), "batch_size": 16, "imitation_torso": "own"}
+    return PeblDDQNSupportConfig(**{**base, **kw})
+
+
+def _transitions(n=60, seed=6):
+    from pebl.data import Transitions
+
+    g = torch.Generator().manual_seed(seed)
+    return Transitions(
+        observations=torch.rand(n, *OBS, generator=g) > 0.5,
+        actions=torch.randint(6, (n,), generator=g),
+        rewards=torch.rand(n, generator=g),
+        terminals=torch.rand(n, generator=g) > 0.9,
+        timeouts=torch.zeros(n, dtype=torch.bool),
+        next_observations=torch.rand(n, *OBS, generator=g) > 0.5,
+    )
+
+
+def test_own_imitation_network_keeps_the_heads_torso_out_of_its_loss():
+    torch.manual_seed(0)
+    algo = PeblDDQN(OBS, 6, _own())
+    assert algo.q.imitation is not None
+    own = {id(p) for p in algo.q.imitation.parameters()}
+    assert own and not own & {id(p) for p in algo.params}  # two optimizers, disjoint
+    assert not own & {id(p) for p in algo.q.torso.parameters()}
+    batch = make_batch(b=2, heads=3)
+    # G's loss alone moves G, and never the Q torso: its gradient there is exactly zero
+    logits = algo.q.logits(batch.obs)
+    ce, _ = algo.imitation_terms(logits, batch)
+    grads = torch.autograd.grad(ce, list(algo.q.torso.parameters()), allow_unused=True)
+    assert all(g is None for g in grads)
+
+
+def test_own_imitation_loss_leaves_out_the_held_out_rows():
+    data = _transitions()
+    algo = PeblDDQN(OBS, 6, _own(imitation_holdout=0.25))
+    algo.attach_data(data)
+    held = algo._imitation_heldout
+    assert held is not None and len(held) == 15  # round(0.25 * 60)
+    again = PeblDDQN(OBS, 6, _own(imitation_holdout=0.25))
+    again.attach_data(data)
+    assert torch.equal(held, again._imitation_heldout)  # a fixed split
+    index = torch.cat([held[:3], torch.tensor([i for i in range(60) if i not in held][:2])])
+    batch = Batch(
+        obs=data.observations[index],
+        action=data.actions[index],
+        reward=data.rewards[index],
+        terminal=data.terminals[index].float(),
+        next_obs=data.next_observations[index],
+        mask=None,
+        index=index,
+    )
+    logits = torch.randn(5, 6)
+    ce, reg = algo.imitation_terms(logits, batch)
+    by_hand = F.cross_entropy(logits[3:], batch.action[3:])  # only the two training rows
+    torch.testing.assert_close(ce, by_hand)
+    torch.testing.assert_close(reg, 0.01 * logits[3:].pow(2).mean())
+
+
+def test_own_imitation_stops_after_patience_checks_and_restores_its_best_weights():
+    algo = PeblDDQN(OBS, 6, _own(imitation_check_every=1, imitation_patience=2))
+    algo.attach_data(_transitions())
+    assert algo.q.imitation is not None
+    losses = iter([1.0, 0.9, 0.95, 0.97])  # best at the second check, then two worse
+    snapshots = []
+
+    def fake_loss():
+        snapshots.append({k: v.clone() for k, v in algo.q.imitation.state_dict().items()})
+        return torch.tensor(next(losses))
+
+    algo.heldout_imitation_loss = fake_loss  # type: ignore[method-assign]
+    algo.check_imitation()
+    algo.check_imitation()
+    best = snapshots[-1]
+    with torch.no_grad():
+        for p in algo.q.imitation.parameters():
+            p.add_(1.0)  # G moves on after its best
+    algo.check_imitation()
+    assert not bool(algo.imitation_stopped) and int(algo.imitation_bad_checks) == 1
+    algo.check_imitation()
+    assert bool(algo.imitation_stopped) and float(algo.imitation_best_loss) == pytest.approx(0.9)
+    for k, v in algo.q.imitation.state_dict().items():
+        assert torch.equal(v, best[k]), k
+    assert not any(p.requires_grad for p in algo.q.imitation.parameters())
+
+
+def test_a_stopped_imitation_network_no_longer_changes_while_the_heads_learn():
+    from pebl.data import Sampler
+
+    data = _transitions()
+    torch.manual_seed(1)
+    algo = PeblDDQN(OBS, 6, _own(imitation_check_every=2, imitation_patience=1, learning_rate=1e-2))
+    algo.attach_data(data)
+    sampler = Sampler(data, 16, seed=0, masks=torch.ones(60, 3, dtype=torch.bool))
+    for _ in range(40):
+        metrics = algo.update(sampler.sample())
+        if bool(algo.imitation_stopped):
+            break
+    assert bool(algo.imitation_stopped), "a patience of one check stops at the first non-gain"
+    assert algo.q.imitation is not None
+    frozen = {k: v.clone() for k, v in algo.q.imitation.state_dict().items()}
+    heads = [p.detach().clone() for p in algo.params]
+    for _ in range(5):
+        metrics = algo.update(sampler.sample())
+    for k, v in algo.q.imitation.state_dict().items():
+        assert torch.equal(v, frozen[k]), k
+    assert any(not torch.equal(a, b) for a, b in zip(heads, algo.params, strict=True))
+    assert torch.isfinite(metrics["imitation_loss"])  # still reported
+    assert metrics["imitation_stopped"] == 1.0
+
+
+def test_own_imitation_resumes_exactly_from_a_state_dict():
+    from pebl.data import Sampler
+
+    data = _transitions()
+    cfg = _own(imitation_check_every=3, imitation_patience=2, learning_rate=1e-2)
+    masks = torch.ones(60, 3, dtype=torch.bool)
+    torch.manual_seed(2)
+    straight = PeblDDQN(OBS, 6, cfg)
+    resumed = PeblDDQN(OBS, 6, cfg)
+    resumed.load_state_dict(straight.state_dict())
+    straight.attach_data(data)
+    sampler = Sampler(data, 16, seed=0, masks=masks)
+    batches = [sampler.sample() for _ in range(30)]
+    for batch in batches:
+        straight.update(batch)
+    resumed.attach_data(data)
+    for batch in batches[:13]:
+        resumed.update(batch)
+    again = PeblDDQN(OBS, 6, cfg)  # a fresh process: built, loaded, data attached
+    again.load_state_dict(resumed.state_dict())
+    again.attach_data(data)
+    for batch in batches[13:]:
+        again.update(batch)
+    assert bool(straight.imitation_stopped), "the test should cross the stop"
+    for (k, a), b in zip(straight.state_dict().items(), again.state_dict().values(), strict=True):
+        if isinstance(a, torch.Tensor):
+            assert torch.equal(a, b), k
+    for a, b in zip(straight.q.parameters(), again.q.parameters(), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_own_imitation_settings_that_make_no_sense_are_refused():
+    from pebl.errors import PeblError
+
+    with pytest.raises(PeblError, match="needs support_threshold"):
+        PeblDDQN(OBS, 6, PeblDDQNConfig(imitation_torso="own"))
+    with pytest.raises(PeblError, match="imitation_holdout"):
+        PeblDDQN(OBS, 6, _own(imitation_holdout=0.0))
+    with pytest.raises(PeblError, match="imitation_check_every"):
+        PeblDDQN(OBS, 6, _own(imitation_check_every=0))
+    with pytest.raises(PeblError, match="imitation_torso"):
+        PeblDDQN(OBS, 6, _own(imitation_torso="twin"))

@@ -102,7 +102,14 @@ def test_every_algorithm_exports_to_torchscript(algo, tmp_path):
         assert_same([t.numpy() for t in scripted(obs)], python_answers(policy, obs.numpy()))
 
 
-def test_minatar_pebl_ddqn_exports_to_onnx(tiny_dataset_file, tmp_path):
+@pytest.mark.parametrize(
+    "algo,extra",
+    [("pebl_ddqn", []), ("pebl_ddqn_support", ["--set", "imitation_torso=own"])],
+    ids=["pebl_ddqn", "support-own-imitation"],
+)
+def test_minatar_pebl_ddqn_exports_to_onnx(tiny_dataset_file, tmp_path, algo, extra):
+    """The thesis's PEBL DDQN, and the support filter with its behaviour model on a network
+    of its own (a second conv torso inside the exported model)."""
     import onnxruntime
 
     run = tmp_path / "run"
@@ -111,7 +118,7 @@ def test_minatar_pebl_ddqn_exports_to_onnx(tiny_dataset_file, tmp_path):
             [
                 "train",
                 "--algo",
-                "pebl_ddqn",
+                algo,
                 "--dataset",
                 str(tiny_dataset_file),
                 "--env",
@@ -131,6 +138,7 @@ def test_minatar_pebl_ddqn_exports_to_onnx(tiny_dataset_file, tmp_path):
                 "hidden=8",
                 "--set",
                 "batch_size=16",
+                *extra,
             ]
         )
         == 0

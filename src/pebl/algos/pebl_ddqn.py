@@ -24,6 +24,19 @@ once, since all actions share the torso and the heads' hidden layers), so the lo
 alone cannot tell them apart; the filter removes them, and the lower bound chooses among the
 rest. The learning target stays the ensemble's lower bound.
 
+``imitation_torso = "own"`` gives the behaviour model G its own network (torso and MLP, its
+own Adam and gradient clipping) and stops its training early: a fixed ``imitation_holdout``
+share of the attached data set's transitions (the same rows for every run on that data set)
+is kept out of its loss, its cross-entropy on them is measured every
+``imitation_check_every`` updates, and once ``imitation_patience`` checks in a row have not
+improved on the best, G goes back to its best weights and stays there. Why
+(results/minatar/ablation-75k/): trained to the end on 50 000 transitions (384 passes at
+75k steps), the shared head memorises the logged actions: on SpaceInvaders its
+cross-entropy falls far below the behaviour policy's own entropy (0.25 against 0.72 at
+epsilon 0.2), the filter then allows little more than the action logged at each state, and
+the target becomes the logged behaviour's value. Without an attached data set (hand-made
+batches) G trains on every row and never stops.
+
 ``cql_alpha`` alpha > 0 (0, off, by default) adds discrete CQL's regulariser to every head,
 masked and normalised as its TD loss (pebl.algos.cql_discrete):
 
@@ -74,6 +87,9 @@ from pebl.nets.ensemble import ensemble_mean_std
 from pebl.nets.qnets import EnsembleQNetwork
 from pebl.speed import chunked_table
 
+#: seeds the held-out split of ``imitation_torso = "own"`` (fixed: the same rows every run)
+IMITATION_SPLIT_SEED = 20261225
+
 
 def supported(logits: Tensor, threshold: float) -> Tensor:
     """``G(a|s) / max_a' G(a'|s) >= threshold`` for imitation logits ``[B, A]`` (bool)."""
@@ -99,6 +115,10 @@ class PeblDDQNConfig:
     prior_torso: str = "shared"  # or "frozen": the priors' own frozen torso (see above)
     support_threshold: float = 0.0  # tau of the support filter; 0: no filter (see above)
     imitation_regulariser: float = 0.01  # the filter's imitation loss: lambda * mean(logit^2)
+    imitation_torso: str = "shared"  # or "own": G on its own network, stopped early (above)
+    imitation_holdout: float = 0.05  # "own": share of the data set held out of G's loss
+    imitation_check_every: int = 1000  # "own": updates between checks of G's held-out loss
+    imitation_patience: int = 5  # "own": checks without improvement before G stops; 0: never
     cql_alpha: float = 0.0  # weight of discrete CQL's regulariser on each head; 0: off (above)
     cache_target: bool = False  # the target net's values at the data's s' as a table (above)
 
@@ -151,6 +171,19 @@ class PeblDDQN(Algorithm):
             raise PeblError(
                 f"pebl_ddqn: support_threshold must be in [0, 1), got {config.support_threshold}"
             )
+        if config.imitation_torso == "own":
+            if config.support_threshold <= 0:
+                raise PeblError("pebl_ddqn: imitation_torso='own' needs support_threshold > 0")
+            if not 0.0 < config.imitation_holdout < 1.0:
+                raise PeblError(
+                    "pebl_ddqn: imitation_holdout must be in (0, 1), "
+                    f"got {config.imitation_holdout}"
+                )
+            if config.imitation_check_every < 1 or config.imitation_patience < 0:
+                raise PeblError(
+                    "pebl_ddqn: imitation_check_every must be >= 1 and imitation_patience "
+                    f">= 0, got {config.imitation_check_every} and {config.imitation_patience}"
+                )
         self.config = cfg = config
         self.device = torch.device(device)
         self.mask_heads, self.mask_prob = cfg.heads, cfg.mask_prob
@@ -162,10 +195,24 @@ class PeblDDQN(Algorithm):
             cfg.prior_scale,
             prior_torso=cfg.prior_torso,
             imitation=cfg.support_threshold > 0,
+            imitation_torso=cfg.imitation_torso,
         )
         self.q.to(self.device)
         self.q_target = copy.deepcopy(self.q).requires_grad_(False)
         self.params = self.q.trainable_parameters()
+        self.own_imitation = self.q.own_imitation
+        if self.own_imitation:  # G learns apart: its own Adam, clipping and early stop
+            assert self.q.imitation is not None
+            own = {id(p) for p in self.q.imitation.parameters()}
+            self.params = [p for p in self.params if id(p) not in own]
+            self.imitation_params = list(self.q.imitation.parameters())
+            self.imitation_opt = adam(self.imitation_params, lr=cfg.learning_rate)
+            self.imitation_best = copy.deepcopy(self.q.imitation).requires_grad_(False)
+            self.imitation_best_loss = torch.tensor(torch.inf)  # on the held-out rows
+            self.imitation_bad_checks = torch.zeros((), dtype=torch.long)
+            self.imitation_stopped = torch.zeros((), dtype=torch.bool)
+        self._imitation_weight: Tensor | None = None  # "own": 1 on G's rows, 0 held out
+        self._imitation_heldout: Tensor | None = None  # "own": the held-out rows
         self.opt = adam(self.params, lr=cfg.learning_rate)
         c_pi = torch.tensor(float(cfg.c_pi), device=self.device)
         self.log_c_pi = c_pi.log().requires_grad_(cfg.auto_c_pi)
@@ -181,6 +228,14 @@ class PeblDDQN(Algorithm):
             "c_pi_opt": self.c_pi_opt,
             "updates": self.updates,
         }
+        if self.own_imitation:
+            self.checkpointed |= {
+                "imitation_opt": self.imitation_opt,
+                "imitation_best": self.imitation_best,
+                "imitation_best_loss": self.imitation_best_loss,
+                "imitation_bad_checks": self.imitation_bad_checks,
+                "imitation_stopped": self.imitation_stopped,
+            }
 
     @property
     def c_pi(self) -> Tensor:
@@ -270,10 +325,69 @@ class PeblDDQN(Algorithm):
     def attach_data(self, data: Transitions) -> None:
         super().attach_data(data)
         self._target_table = self._target_version = None
+        if self.own_imitation:
+            # A fixed split (the same rows for every run on this data set), so a resumed run
+            # holds out the rows it held out before.
+            n = len(data)
+            held = max(1, round(self.config.imitation_holdout * n))
+            rows = torch.randperm(n, generator=torch.Generator().manual_seed(IMITATION_SPLIT_SEED))
+            self._imitation_heldout = rows[:held].to(self.device)
+            weight = torch.ones(n, device=self.device)
+            weight[self._imitation_heldout] = 0.0
+            self._imitation_weight = weight
 
     def load_state_dict(self, state: dict) -> None:
         super().load_state_dict(state)
         self._target_table = self._target_version = None  # another target network
+        if self.own_imitation:
+            assert self.q.imitation is not None
+            self.q.imitation.requires_grad_(not bool(self.imitation_stopped))
+
+    def imitation_terms(self, logits: Tensor, batch: Batch) -> tuple[Tensor, Tensor]:
+        """G's cross-entropy on the batch's actions and its regulariser lambda * mean(logit^2),
+        both over the rows G trains on (all of them, but for the held-out rows of ``own``)."""
+        logits = logits.float()
+        per_row = F.cross_entropy(logits, batch.action, reduction="none")
+        squares = logits.pow(2).mean(-1)
+        if self._imitation_weight is None or batch.index is None:
+            return per_row.mean(), self.config.imitation_regulariser * squares.mean()
+        weight = self._imitation_weight[batch.index]
+        total = weight.sum().clamp_min(1.0)
+        return (
+            (weight * per_row).sum() / total,
+            self.config.imitation_regulariser * (weight * squares).sum() / total,
+        )
+
+    @torch.no_grad()
+    def heldout_imitation_loss(self) -> Tensor:
+        """G's mean cross-entropy on the held-out rows of the attached data set (float32)."""
+        assert self._data is not None and self._imitation_heldout is not None
+        assert self.q.imitation is not None
+        rows, data, net = self._imitation_heldout, self._data, self.q.imitation
+        total = torch.zeros((), device=self.device)
+        for start in range(0, len(rows), 4096):
+            chunk = rows[start : start + 4096]
+            logits = net(data.observations[chunk.cpu()].to(self.device)).float()
+            actions = data.actions[chunk.cpu()].to(self.device)
+            total += F.cross_entropy(logits, actions, reduction="sum")
+        return total / len(rows)
+
+    @torch.no_grad()
+    def check_imitation(self) -> None:
+        """The early stop of ``own``: keep G's best weights by held-out loss; after
+        ``imitation_patience`` checks without improvement, restore them and stop G."""
+        assert self.q.imitation is not None
+        loss = self.heldout_imitation_loss()
+        if loss < self.imitation_best_loss:
+            self.imitation_best_loss.copy_(loss)
+            self.imitation_best.load_state_dict(self.q.imitation.state_dict())
+            self.imitation_bad_checks.zero_()
+            return
+        self.imitation_bad_checks += 1
+        if int(self.imitation_bad_checks) >= self.config.imitation_patience:
+            self.q.imitation.load_state_dict(self.imitation_best.state_dict())
+            self.q.imitation.requires_grad_(False)
+            self.imitation_stopped.fill_(True)
 
     @torch.no_grad()
     def cached_priors(self, index: Tensor | None) -> tuple[Tensor | None, Tensor | None]:
@@ -299,6 +413,12 @@ class PeblDDQN(Algorithm):
 
     def update(self, batch: Batch) -> dict[str, Tensor]:
         cfg = self.config
+        if (
+            self.own_imitation
+            and self._imitation_heldout is not None
+            and bool(self.imitation_best_loss.isinf())
+        ):
+            self.check_imitation()  # the untrained G's held-out loss: the first best
         prior, prior_next = self.cached_priors(batch.index)
         target_next = self.cached_target(batch.index)
         q_all, logits, next_q = self.fast(self.forward_terms)(
@@ -314,16 +434,27 @@ class PeblDDQN(Algorithm):
             conservative = masked_ensemble_loss(per_head, batch.mask)
             loss = loss + cfg.cql_alpha * conservative
         imitation_loss = None
-        if logits is not None:
-            imitation_loss = F.cross_entropy(logits.float(), batch.action)
-            loss = loss + imitation_loss + cfg.imitation_regulariser * logits.float().pow(2).mean()
+        learn_imitation = logits is not None and not (
+            self.own_imitation and bool(self.imitation_stopped)
+        )
+        if logits is not None:  # a stopped G's loss is only reported (no graph then)
+            imitation_loss, regulariser = self.imitation_terms(logits, batch)
+            if learn_imitation:  # with "own", G's graph is apart: each net gets its own grads
+                loss = loss + imitation_loss + regulariser
         self.opt.zero_grad(set_to_none=True)
+        if self.own_imitation:
+            self.imitation_opt.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = clip_and_step(self.opt, self.params, cfg.grad_clip)
+        if self.own_imitation and learn_imitation:
+            clip_and_step(self.imitation_opt, self.imitation_params, cfg.grad_clip)
 
         metrics = {"loss": loss.detach(), "grad_norm": grad_norm, "target_mean": y.mean()}
         if imitation_loss is not None:
             metrics["imitation_loss"] = imitation_loss.detach()
+        if self.own_imitation:
+            metrics["imitation_heldout_best"] = self.imitation_best_loss.clone()
+            metrics["imitation_stopped"] = self.imitation_stopped.float()
         if conservative is not None:
             metrics["cql_regulariser"] = conservative.detach()
         with torch.no_grad():
@@ -347,6 +478,14 @@ class PeblDDQN(Algorithm):
         self.updates += 1
         if int(self.updates) % cfg.target_update_every == 0:
             hard_update(self.q_target, self.q)
+        if (
+            self.own_imitation
+            and cfg.imitation_patience > 0
+            and self._imitation_heldout is not None
+            and not bool(self.imitation_stopped)
+            and int(self.updates) % cfg.imitation_check_every == 0
+        ):
+            self.check_imitation()
         return metrics
 
     @torch.no_grad()

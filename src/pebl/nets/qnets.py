@@ -53,9 +53,16 @@ class EnsembleQNetwork(nn.Module):
     torso features as the heads. ``"frozen"`` (a named variant, docs/method.md): the priors read the
     observation through their own frozen torso, so a prior's output is a fixed function of the
     observation: no gradient flows through it, and on data-set states it can be computed once.
+
+    ``imitation`` adds logits of the behaviour policy (PEBL DDQN's support filter):
+    ``imitation_torso="shared"`` reads them from the same torso features as the heads (one
+    MLP); ``"own"`` gives them a network of their own (a torso and an MLP, ``QNetwork``), so
+    the heads' torso never sees the imitation loss and the behaviour model can be stopped
+    while the heads go on learning.
     """
 
     PRIOR_TORSOS = ("shared", "frozen")
+    IMITATION_TORSOS = ("shared", "own")
 
     def __init__(
         self,
@@ -66,12 +73,18 @@ class EnsembleQNetwork(nn.Module):
         prior_scale: float,
         prior_torso: str = "shared",
         imitation: bool = False,
+        imitation_torso: str = "shared",
     ) -> None:
         super().__init__()
         if prior_torso not in self.PRIOR_TORSOS:
             raise PeblError(
                 f"prior_torso: unknown value {prior_torso!r}; "
                 f"choose from {', '.join(self.PRIOR_TORSOS)}"
+            )
+        if imitation_torso not in self.IMITATION_TORSOS:
+            raise PeblError(
+                f"imitation_torso: unknown value {imitation_torso!r}; "
+                f"choose from {', '.join(self.IMITATION_TORSOS)}"
             )
         self.torso = make_torso(obs_shape)
         self.heads = RandomizedPriorEnsemble(
@@ -80,9 +93,14 @@ class EnsembleQNetwork(nn.Module):
         self.prior_torso = None
         if prior_torso == "frozen":  # built last: the shared variant's initialisation is unchanged
             self.prior_torso = make_torso(obs_shape).requires_grad_(False)
-        # An imitation head on the same torso: logits of the behaviour policy (PEBL DDQN's
-        # support filter); built after everything else, so the other weights are unchanged.
-        self.imitation = mlp(self.torso.out_features, hidden, n_actions) if imitation else None
+        # The behaviour policy's logits (PEBL DDQN's support filter); built after everything
+        # else, so the other weights are unchanged.
+        self.own_imitation = imitation and imitation_torso == "own"
+        self.imitation: nn.Module | None = None
+        if self.own_imitation:
+            self.imitation = QNetwork(obs_shape, n_actions, hidden)
+        elif imitation:
+            self.imitation = mlp(self.torso.out_features, hidden, n_actions)
 
     def trainable_parameters(self) -> list[nn.Parameter]:
         extra = list(self.imitation.parameters()) if self.imitation is not None else []
@@ -96,7 +114,23 @@ class EnsembleQNetwork(nn.Module):
 
     def forward(self, obs: Tensor, prior: Tensor | None = None) -> Tensor:
         """``prior``: the frozen torso's ``prior_values(obs)``, when already known."""
-        return self.values_and_logits(obs, prior)[0]
+        return self._values(self.torso(obs), obs, prior)
+
+    def _values(self, features: Tensor, obs: Tensor, prior: Tensor | None) -> Tensor:
+        if self.prior_torso is None:
+            return self.heads(features)
+        if prior is None:
+            prior = self.prior_values(obs)
+        return self.heads.trainable(features) + prior
+
+    def logits(self, obs: Tensor, features: Tensor | None = None) -> Tensor | None:
+        """The imitation logits ``[B, |A|]`` (None without the imitation head); ``features``:
+        the torso's, when already computed (the shared imitation torso reads them)."""
+        if self.imitation is None:
+            return None
+        if self.own_imitation:
+            return self.imitation(obs)
+        return self.imitation(self.torso(obs) if features is None else features)
 
     @torch.no_grad()
     def parts(self, obs: Tensor) -> tuple[Tensor, Tensor]:
@@ -116,9 +150,4 @@ class EnsembleQNetwork(nn.Module):
         """Q heads ``[H, B, |A|]`` and the imitation logits ``[B, |A|]`` (None without the
         imitation head) from one pass of the torso."""
         features = self.torso(obs)
-        logits = self.imitation(features) if self.imitation is not None else None
-        if self.prior_torso is None:
-            return self.heads(features), logits
-        if prior is None:
-            prior = self.prior_values(obs)
-        return self.heads.trainable(features) + prior, logits
+        return self._values(features, obs, prior), self.logits(obs, features)
