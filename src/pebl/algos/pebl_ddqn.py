@@ -91,6 +91,14 @@ from pebl.speed import chunked_table
 IMITATION_SPLIT_SEED = 20261225
 
 
+def imitation_heldout_rows(n: int, fraction: float) -> Tensor:
+    """The rows of an ``n``-transition data set that ``imitation_torso = "own"`` keeps out of
+    the behaviour model's loss: ``round(fraction * n)`` of them (at least one), the same for
+    every run on a data set of that size."""
+    rows = torch.randperm(n, generator=torch.Generator().manual_seed(IMITATION_SPLIT_SEED))
+    return rows[: max(1, round(fraction * n))]
+
+
 def supported(logits: Tensor, threshold: float) -> Tensor:
     """``G(a|s) / max_a' G(a'|s) >= threshold`` for imitation logits ``[B, A]`` (bool)."""
     probs = logits.float().softmax(-1)
@@ -329,9 +337,8 @@ class PeblDDQN(Algorithm):
             # A fixed split (the same rows for every run on this data set), so a resumed run
             # holds out the rows it held out before.
             n = len(data)
-            held = max(1, round(self.config.imitation_holdout * n))
-            rows = torch.randperm(n, generator=torch.Generator().manual_seed(IMITATION_SPLIT_SEED))
-            self._imitation_heldout = rows[:held].to(self.device)
+            self._imitation_heldout = imitation_heldout_rows(n, self.config.imitation_holdout)
+            self._imitation_heldout = self._imitation_heldout.to(self.device)
             weight = torch.ones(n, device=self.device)
             weight[self._imitation_heldout] = 0.0
             self._imitation_weight = weight
