@@ -42,6 +42,20 @@ def terminal_batch(actions, heads=None):
     )
 
 
+def random_transitions(n, g):
+    """``n`` random MinAtar-shaped transitions drawn from the generator ``g``."""
+    from pebl.data import Transitions
+
+    return Transitions(
+        observations=torch.rand(n, *OBS, generator=g) > 0.5,
+        actions=torch.randint(6, (n,), generator=g),
+        rewards=torch.rand(n, generator=g),
+        terminals=torch.rand(n, generator=g) > 0.9,
+        timeouts=torch.zeros(n, dtype=torch.bool),
+        next_observations=torch.rand(n, *OBS, generator=g) > 0.5,
+    )
+
+
 class Fixed(torch.nn.Module):
     """A stand-in network returning fixed values, whatever the input."""
 
@@ -268,18 +282,11 @@ def test_frozen_prior_torso_stays_constant_and_keeps_the_shared_initialisation()
 
 
 def test_frozen_prior_cache_matches_the_online_priors():
-    from pebl.data import Sampler, Transitions
+    from pebl.data import Sampler
 
     g = torch.Generator().manual_seed(6)
     n = 50
-    data = Transitions(
-        observations=torch.rand(n, *OBS, generator=g) > 0.5,
-        actions=torch.randint(6, (n,), generator=g),
-        rewards=torch.rand(n, generator=g),
-        terminals=torch.rand(n, generator=g) > 0.9,
-        timeouts=torch.zeros(n, dtype=torch.bool),
-        next_observations=torch.rand(n, *OBS, generator=g) > 0.5,
-    )
+    data = random_transitions(n, g)
     masks = torch.rand(n, 3, generator=g) > 0.2
     torch.manual_seed(7)
     cached = PeblDDQN(OBS, 6, _frozen(batch_size=16))
@@ -304,18 +311,11 @@ def test_target_cache_gives_the_uncached_updates_across_target_updates(variant):
     """cache_target: the target net's values at s' from a table rebuilt after every target
     update give the updates the target forward pass gives, through several target updates
     and a checkpoint reload (the table of another target network is not reused)."""
-    from pebl.data import Sampler, Transitions
+    from pebl.data import Sampler
 
     g = torch.Generator().manual_seed(6)
     n = 60
-    data = Transitions(
-        observations=torch.rand(n, *OBS, generator=g) > 0.5,
-        actions=torch.randint(6, (n,), generator=g),
-        rewards=torch.rand(n, generator=g),
-        terminals=torch.rand(n, generator=g) > 0.9,
-        timeouts=torch.zeros(n, dtype=torch.bool),
-        next_observations=torch.rand(n, *OBS, generator=g) > 0.5,
-    )
+    data = random_transitions(n, g)
     masks = torch.rand(n, 3, generator=g) > 0.2
     kw = {"heads": 3, "hidden": (8,), "batch_size": 16, "target_update_every": 3, **variant}
     torch.manual_seed(7)
@@ -552,17 +552,7 @@ def _own(**kw):
 
 
 def _transitions(n=60, seed=6):
-    from pebl.data import Transitions
-
-    g = torch.Generator().manual_seed(seed)
-    return Transitions(
-        observations=torch.rand(n, *OBS, generator=g) > 0.5,
-        actions=torch.randint(6, (n,), generator=g),
-        rewards=torch.rand(n, generator=g),
-        terminals=torch.rand(n, generator=g) > 0.9,
-        timeouts=torch.zeros(n, dtype=torch.bool),
-        next_observations=torch.rand(n, *OBS, generator=g) > 0.5,
-    )
+    return random_transitions(n, torch.Generator().manual_seed(seed))
 
 
 def test_own_imitation_network_keeps_the_heads_torso_out_of_its_loss():
