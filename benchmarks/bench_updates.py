@@ -102,7 +102,8 @@ def attach_data_set(algo, batch: Batch, shape: str, n: int = 50_000) -> None:
     """A 50k-transition data set holding the batch's rows at random positions, attached to the
     algorithm: PEBL DDQN with ``prior_torso=frozen`` and PEBL SAC with ``cache_data_priors``
     gather their priors from a table over it (built here, before timing) instead of
-    evaluating them."""
+    evaluating them; with ``imitation_torso=own`` its behaviour model holds out some of its
+    rows and checks its loss on them every ``imitation_check_every`` updates, as in a run."""
     obs_shape, actions = SHAPES[shape]
     g = torch.Generator().manual_seed(1)
     dev = batch.obs.device
@@ -139,7 +140,11 @@ def build_case(name: str, shape: str, overrides: dict, device: str = "cpu") -> t
     obs_shape, actions = SHAPES[shape]
     algo = algos.build(name, obs_shape, actions, config, device=device)
     batch = make_batch(shape, getattr(config, "heads", 0), device)
-    if overrides.get("prior_torso") == "frozen" or overrides.get("cache_data_priors"):
+    if (
+        overrides.get("prior_torso") == "frozen"
+        or overrides.get("cache_data_priors")
+        or overrides.get("imitation_torso") == "own"
+    ):
         attach_data_set(algo, batch, shape)
     return algo, batch
 
@@ -229,6 +234,7 @@ def main() -> None:
         ("pebl_ddqn", "breakout", {"heads": 10}),
         ("pebl_ddqn", "breakout", {"heads": 10, "prior_torso": "frozen"}),
         ("pebl_ddqn_support", "breakout", {"heads": 10}),
+        ("pebl_ddqn_support", "breakout", {"heads": 10, "imitation_torso": "own"}),
         ("ddqn", "breakout", {}),
         ("cql_discrete", "breakout", {}),
         ("bcq", "breakout", {}),
@@ -283,6 +289,8 @@ def main() -> None:
             if r.get("prior_torso") == "frozen"
             else "cached"
             if r.get("cache_data_priors")
+            else "own G"
+            if r.get("imitation_torso") == "own"
             else r.get("activation", "")
         )
         print(
