@@ -690,3 +690,14 @@ def test_own_imitation_settings_that_make_no_sense_are_refused():
         PeblDDQN(OBS, 6, _own(imitation_check_every=0))
     with pytest.raises(PeblError, match="imitation_torso"):
         PeblDDQN(OBS, 6, _own(imitation_torso="twin"))
+
+
+def test_own_imitation_with_no_patience_tracks_its_held_out_loss_and_never_stops():
+    algo = PeblDDQN(OBS, 6, _own(imitation_check_every=1, imitation_patience=0))
+    algo.attach_data(_transitions())
+    losses = iter([1.0, 1.1, 1.2, 1.3, 0.5])
+    algo.heldout_imitation_loss = lambda: torch.tensor(next(losses))  # type: ignore[method-assign]
+    for _ in range(5):
+        algo.check_imitation()
+    assert not bool(algo.imitation_stopped)
+    assert float(algo.imitation_best_loss) == pytest.approx(0.5)

@@ -382,7 +382,8 @@ class PeblDDQN(Algorithm):
     @torch.no_grad()
     def check_imitation(self) -> None:
         """The early stop of ``own``: keep G's best weights by held-out loss; after
-        ``imitation_patience`` checks without improvement, restore them and stop G."""
+        ``imitation_patience`` checks without improvement, restore them and stop G (with a
+        patience of 0 the held-out loss is still tracked, and G never stops)."""
         assert self.q.imitation is not None
         loss = self.heldout_imitation_loss()
         if loss < self.imitation_best_loss:
@@ -391,7 +392,8 @@ class PeblDDQN(Algorithm):
             self.imitation_bad_checks.zero_()
             return
         self.imitation_bad_checks += 1
-        if int(self.imitation_bad_checks) >= self.config.imitation_patience:
+        patience = self.config.imitation_patience
+        if patience > 0 and int(self.imitation_bad_checks) >= patience:
             self.q.imitation.load_state_dict(self.imitation_best.state_dict())
             self.q.imitation.requires_grad_(False)
             self.imitation_stopped.fill_(True)
@@ -487,7 +489,6 @@ class PeblDDQN(Algorithm):
             hard_update(self.q_target, self.q)
         if (
             self.own_imitation
-            and cfg.imitation_patience > 0
             and self._imitation_heldout is not None
             and not bool(self.imitation_stopped)
             and int(self.updates) % cfg.imitation_check_every == 0
