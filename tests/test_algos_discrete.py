@@ -701,3 +701,19 @@ def test_own_imitation_with_no_patience_tracks_its_held_out_loss_and_never_stops
         algo.check_imitation()
     assert not bool(algo.imitation_stopped)
     assert float(algo.imitation_best_loss) == pytest.approx(0.5)
+
+
+@pytest.mark.parametrize("imitation_torso", ["shared", "own"])
+def test_behaviour_gives_the_filters_model_and_the_actions_it_allows(imitation_torso):
+    from pebl.algos.pebl_ddqn import PeblDDQNSupportConfig, supported
+
+    torch.manual_seed(0)
+    algo = PeblDDQN(
+        OBS, 6, PeblDDQNSupportConfig(heads=3, hidden=(8,), imitation_torso=imitation_torso)
+    )
+    obs = make_batch(b=2).obs
+    probs, allowed = algo.behaviour(obs)
+    logits = algo.q.logits(obs)
+    torch.testing.assert_close(probs, logits.softmax(-1))
+    assert torch.equal(allowed, supported(logits, 0.3))
+    assert PeblDDQN(OBS, 6, PeblDDQNConfig(heads=3, hidden=(8,))).behaviour(obs) is None

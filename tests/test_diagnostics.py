@@ -51,6 +51,25 @@ def test_discrete_stats_match_a_hand_computation():
     )
 
 
+def test_the_support_filters_behaviour_model_is_measured_at_the_datas_actions():
+    class Filtered(Stub):
+        """G(.|s) = [0.5, 0.3, 0.1, 0.1] everywhere; the filter allows actions 0 and 1."""
+
+        def behaviour(self, obs):
+            probs = torch.tensor([[0.5, 0.3, 0.1, 0.1]]).expand(obs.shape[0], -1)
+            return probs, probs >= 0.3
+
+    data = data_with_actions([0, 1, 2, 3])
+    stats = ensemble_stats(Filtered(), data, n_actions=4, states=10_000)
+    index = torch.randint(4, (4,), generator=torch.Generator().manual_seed(0))
+    acts = torch.tensor([0, 1, 2, 3])[index]
+    assert stats["filter_allowed_actions"] == pytest.approx(2.0)
+    assert stats["filter_allows_data_action"] == pytest.approx((acts <= 1).float().mean().item())
+    g = torch.tensor([0.5, 0.3, 0.1, 0.1])
+    assert stats["behaviour_data_action_probability"] == pytest.approx(g[acts].mean().item())
+    assert "filter_allowed_actions" not in ensemble_stats(Stub(), data, n_actions=4)
+
+
 def test_an_algorithm_without_an_ensemble_is_a_clear_error():
     class NoEnsemble(Stub):
         name = "ddqn"

@@ -46,7 +46,13 @@ def ensemble_stats(
     (``value_parts``: PEBL DDQN), ``sigma_data_actions_heads`` and ``sigma_data_actions_priors``
     are the spreads over heads of those two terms at the data's actions: a spread that is
     mostly the priors' is noise the training never shaped, one that is the heads' is
-    disagreement the data left open.
+    disagreement the data left open. Where the algorithm has a support filter (``behaviour``:
+    PEBL DDQN with ``support_threshold`` > 0), ``filter_allowed_actions`` is the mean number
+    of actions it allows, ``filter_allows_data_action`` the share of states where it allows
+    the data's action, and ``behaviour_data_action_probability`` the behaviour model's mean
+    probability of the data's action: near 1 on data with random actions, the model has
+    memorised the logged draws (an epsilon-greedy policy over A actions gives its own
+    actions (1 - eps + eps/A)^2 + (A - 1)(eps/A)^2 on average).
     """
     probe = algo.value(data.observations[:1], data.actions[:1])
     if probe is None or probe.std is None:
@@ -65,6 +71,7 @@ def ensemble_stats(
         sums.setdefault(key, []).append(value.reshape(-1))
 
     parts = getattr(algo, "value_parts", None)
+    behaviour = getattr(algo, "behaviour", None)
     for rows in index.split(chunk):
         obs, action = data.observations[rows], data.actions[rows]
         at_data = algo.value(obs, action)
@@ -88,6 +95,13 @@ def ensemble_stats(
                 add("sigma_other_actions", est.std)
                 add("mean_other_actions", est.mean)
             add("policy_matches_data", (policy == action).float())
+            model = behaviour(obs) if behaviour is not None else None
+            if model is not None:
+                probs, allowed = model
+                at = action.view(-1, 1)
+                add("filter_allowed_actions", allowed.float().sum(-1))
+                add("filter_allows_data_action", allowed.gather(1, at).float())
+                add("behaviour_data_action_probability", probs.gather(1, at))
         if not discrete:
             uniform = torch.rand(action.shape, generator=g, dtype=torch.float32) * 2 - 1
             at_random = algo.value(obs, uniform.to(action.device, action.dtype))

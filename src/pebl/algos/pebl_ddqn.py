@@ -502,6 +502,15 @@ class PeblDDQN(Algorithm):
         return self.pessimistic(q, self.c_pi, logits).argmax(-1)
 
     @torch.no_grad()
+    def behaviour(self, obs: Tensor) -> tuple[Tensor, Tensor] | None:
+        """The support filter's behaviour model G(.|s) ``[B, A]`` and the actions it allows
+        (bool ``[B, A]``); None without the filter (``pebl ensemble-stats``)."""
+        logits = self.q.logits(obs)
+        if logits is None:
+            return None
+        return logits.float().softmax(-1), supported(logits, self.config.support_threshold)
+
+    @torch.no_grad()
     def value_parts(self, obs: Tensor, action: Tensor) -> tuple[Tensor, Tensor]:
         """Each head's value at ``action`` split into its trained head's and its prior's
         terms, ``[H, B]`` each (``pebl ensemble-stats``: which of the two the spread comes
