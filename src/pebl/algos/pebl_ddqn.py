@@ -342,6 +342,8 @@ class PeblDDQN(Algorithm):
             weight = torch.ones(n, device=self.device)
             weight[self._imitation_heldout] = 0.0
             self._imitation_weight = weight
+            if bool(self.imitation_best_loss.isinf()):
+                self.check_imitation()  # the untrained G's held-out loss is the first best
 
     def load_state_dict(self, state: dict) -> None:
         super().load_state_dict(state)
@@ -370,14 +372,15 @@ class PeblDDQN(Algorithm):
         """G's mean cross-entropy on the held-out rows of the attached data set (float32)."""
         assert self._data is not None and self._imitation_heldout is not None
         assert self.q.imitation is not None
-        rows, data, net = self._imitation_heldout, self._data, self.q.imitation
-        total = torch.zeros((), device=self.device)
-        for start in range(0, len(rows), 4096):
-            chunk = rows[start : start + 4096]
-            logits = net(data.observations[chunk.cpu()].to(self.device)).float()
-            actions = data.actions[chunk.cpu()].to(self.device)
-            total += F.cross_entropy(logits, actions, reduction="sum")
-        return total / len(rows)
+        rows, data, net = self._imitation_heldout.cpu(), self._data, self.q.imitation
+
+        def per_row(part: slice) -> Tensor:
+            index = rows[part]
+            logits = net(data.observations[index].to(self.device)).float()
+            actions = data.actions[index].to(self.device)
+            return F.cross_entropy(logits, actions, reduction="none").unsqueeze(0)
+
+        return chunked_table(per_row, len(rows), 4096).mean()
 
     @torch.no_grad()
     def check_imitation(self) -> None:
@@ -422,12 +425,6 @@ class PeblDDQN(Algorithm):
 
     def update(self, batch: Batch) -> dict[str, Tensor]:
         cfg = self.config
-        if (
-            self.own_imitation
-            and self._imitation_heldout is not None
-            and bool(self.imitation_best_loss.isinf())
-        ):
-            self.check_imitation()  # the untrained G's held-out loss: the first best
         prior, prior_next = self.cached_priors(batch.index)
         target_next = self.cached_target(batch.index)
         q_all, logits, next_q = self.fast(self.forward_terms)(
