@@ -627,3 +627,32 @@ def test_medium_replay_without_any_action_log_reruns_the_start_from_the_checkpoi
     (tmp_path / "state.pt").unlink()
     with pytest.raises(PeblError, match="no medium_replay.npz, trajectory.npz or state.pt"):
         generate_locomotion("hopper-medium-replay", 0, tmp_path, progress=False)
+
+
+def test_a_run_killed_between_its_log_and_its_checkpoint_resumes_bit_for_bit(tmp_path, monkeypatch):
+    """The action log is written before ``state.pt``: a kill in between leaves a log that runs
+    ahead of the checkpoint; the resume cuts it back to the checkpoint's step and ends as a
+    straight run does."""
+    straight = train_online_sac(TINY, tmp_path / "a", progress=False)
+    run, real_save, calls = tmp_path / "b", sac_online.save_torch, []
+
+    def die_on_second_state(path, obj):
+        if path.name == "state.pt":
+            calls.append(obj["step"])
+            if len(calls) == 2:
+                raise KeyboardInterrupt  # the log of this checkpoint is already written
+        return real_save(path, obj)
+
+    monkeypatch.setattr(sac_online, "save_torch", die_on_second_state)
+    with pytest.raises(KeyboardInterrupt):
+        train_online_sac(TINY, run, progress=False)
+    monkeypatch.setattr(sac_online, "save_torch", real_save)
+    ahead = np.load(run / "trajectory.npz")
+    assert len(ahead["actions"]) == calls[1] > int(load_torch(run / "state.pt")["step"]) == calls[0]
+    resumed = train_online_sac(TINY, run, progress=False)
+    a, b = load_torch(straight), load_torch(resumed)
+    for key in a["actor"]:
+        assert torch.equal(a["actor"][key], b["actor"][key]), key
+    la, lb = np.load(tmp_path / "a" / "trajectory.npz"), np.load(run / "trajectory.npz")
+    for key in ("actions", "seeds", "reward_sum"):
+        assert np.array_equal(la[key], lb[key]), key

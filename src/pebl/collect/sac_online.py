@@ -22,12 +22,13 @@ counters, the learning curve: ~3 MB) and ``trajectory.npz``, the actions taken a
 episode's reset seed (4 bytes per action dimension per step: 12-24 MB at 1M steps; the actions
 in part files of at most 3 MiB beside it, :func:`save_action_log`, so that the whole
 checkpoint can be committed and a run resumes from a clean checkout). Written at
-the first episode end after every ``checkpoint_every`` steps; on resume the buffer is rebuilt by
-replaying the logged actions through the environment (MuJoCo is deterministic: the replayed
-rewards must match the logged ones, or the resume is refused), so the run continues bit for bit
-as if never stopped. The same replay regenerates medium-replay, from ``medium_replay.npz``:
-the log's prefix up to the medium snapshot, written when the run ends and committed (in parts
-under 4 MiB where it is longer: :func:`save_action_log`).
+the first episode end after every ``checkpoint_every`` steps, the log first (a run killed
+between the two writes resumes from the log's head up to ``state.pt``'s step); on resume the
+buffer is rebuilt by replaying the logged actions through the environment (MuJoCo is
+deterministic: the replayed rewards must match the logged ones, or the resume is refused), so
+the run continues bit for bit as if never stopped. The same replay regenerates medium-replay,
+from ``medium_replay.npz``: the log's prefix up to the medium snapshot, written when the run
+ends and committed (in parts under 4 MiB where it is longer: :func:`save_action_log`).
 ``history.json`` is the learning curve; ``metrics.csv`` and ``tb/`` (TensorBoard) the training
 metrics (``pebl.trainlog``, as ``pebl train`` writes them); ``snapshots/`` the actors evaluated
 inside ``snapshot_window`` (fractions of D4RL's expert reference return), where the medium
@@ -361,6 +362,19 @@ def read_checkpoint(run_dir: Path, config_json: str, total_steps: int, act_dim: 
     if "reward_sum" not in arrays:
         raise PeblError(f"{log_path}: no array 'reward_sum' in the action log")
     reward_sum = arrays["reward_sum"]
+    if len(actions) > step and "episodes_started" in ck:
+        # the log is written first: a kill before the checkpoint's own write leaves a log
+        # that runs ahead of it, whose head up to the checkpoint's step is the checkpoint's
+        started, kept_sum, state_path = (
+            ck["episodes_started"],
+            ck.get("reward_sum"),
+            run_dir / "state.pt",
+        )
+        if not isinstance(started, int) or not 0 <= started <= len(seeds):
+            raise PeblError(f"{state_path}: 'episodes_started' {started!r} does not fit its log")
+        if not isinstance(kept_sum, float):
+            raise PeblError(f"{state_path}: 'reward_sum' missing or not a number")
+        actions, seeds, reward_sum = actions[:step], seeds[:started], np.asarray(kept_sum)
     if actions.dtype != np.float32 or actions.shape != (step, act_dim):
         raise PeblError(
             f"{log_path}: actions {actions.dtype} {list(actions.shape)} for a checkpoint at "
@@ -487,6 +501,10 @@ def train_online_sac(
                 "step": step,
                 "history_json": json.dumps(history),
                 "episode_returns_json": json.dumps(episode_returns),
+                # what the log held at this step: a run killed after the log's write and
+                # before this one's resumes from a log that runs ahead, cut back to these
+                "reward_sum": float(reward_sum),
+                "episodes_started": len(seeds),
             },
         )
 
