@@ -100,6 +100,21 @@ def test_evaluation_overestimation_is_estimate_minus_discounted_return():
     assert s["return_mean"] == 3.0 and s["episodes"] == 4
     assert s["overestimation"]["mean"] == pytest.approx(5.0 - g0)
     assert s["overestimation"]["lower_bound"] == pytest.approx(4.0 - g0)
+    assert s["overestimation"]["mean_stderr"] == 0.0  # every episode the same
+
+
+def test_overestimation_stderr_is_over_the_episodes():
+    """The standard error of the over-estimation: the sample standard deviation of the
+    episodes' (estimate - G0) over the square root of their number."""
+    from pebl.evaluate import EvalResult
+
+    res = EvalResult([1.0, 2.0, 4.0], [1, 1, 1], [1.0, 2.0, 4.0], [False] * 3, [3.0, 3.0, 3.0])
+    over = res.summary()["overestimation"]
+    gaps = np.array([2.0, 1.0, -1.0])
+    assert over["mean"] == pytest.approx(2 / 3)
+    assert over["mean_stderr"] == pytest.approx(gaps.std(ddof=1) / np.sqrt(3))
+    one = EvalResult([1.0], [1], [1.0], [False], [3.0]).summary()["overestimation"]
+    assert one["mean_stderr"] is None
 
 
 # --------------------------------------------------------------------------- the DQN expert

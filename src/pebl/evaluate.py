@@ -91,7 +91,12 @@ class EvalResult:
         g0 = np.asarray(self.discounted_returns)
         over: dict[str, float | None] | None = None
         if self.value_mean:
-            over = {"mean": float(np.mean(np.asarray(self.value_mean) - g0))}
+            gap = np.asarray(self.value_mean) - g0
+            over = {"mean": float(gap.mean())}
+            # over the episodes only: the spread across training seeds is the results' to show
+            over["mean_stderr"] = (
+                float(gap.std(ddof=1) / np.sqrt(len(gap))) if len(gap) > 1 else None
+            )
             over["lower_bound"] = (
                 float(np.mean(np.asarray(self.value_lower) - g0)) if self.value_lower else None
             )
