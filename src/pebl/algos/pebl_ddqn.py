@@ -34,8 +34,10 @@ improved on the best, G goes back to its best weights and stays there. Why
 75k steps), the shared head memorises the logged actions: on SpaceInvaders its
 cross-entropy falls far below the behaviour policy's own entropy (0.25 against 0.72 at
 epsilon 0.2), the filter then allows little more than the action logged at each state, and
-the target becomes the logged behaviour's value. Without an attached data set (hand-made
-batches) G trains on every row and never stops.
+the target becomes the logged behaviour's value. Tried at 75k and rejected by the selection
+rule (over-estimation +0.11 on Breakout epsilon 0.8), the best learner measured on the
+SpaceInvaders development cells. Without an attached data set (hand-made batches) G trains on
+every row and never stops.
 
 ``cql_alpha`` alpha > 0 (0, off, by default) adds discrete CQL's regulariser to every head,
 masked and normalised as its TD loss (pebl.algos.cql_discrete):
@@ -46,7 +48,8 @@ masked and normalised as its TD loss (pebl.algos.cql_discrete):
 It lowers each head's soft maximum over the actions while raising its value at the data's
 action: the data's behaviour ranks the actions where the ensemble's spread cannot (on broad
 data every action is supported and sigma is about the same on all of them). Acting and the
-learning target stay the ensemble's lower bound. A candidate of results/minatar/ablation-75k/.
+learning target stay the ensemble's lower bound. Tried at 75k and rejected
+(results/minatar/ablation-75k/).
 
 ``cache_target`` (off by default): the target network changes only at its hard updates, so
 its values at the data set's s' are constants in between. With it, they are computed for the
