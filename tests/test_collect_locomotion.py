@@ -647,8 +647,8 @@ def test_a_run_killed_between_its_log_and_its_checkpoint_resumes_bit_for_bit(tmp
     with pytest.raises(KeyboardInterrupt):
         train_online_sac(TINY, run, progress=False)
     monkeypatch.setattr(sac_online, "save_torch", real_save)
-    ahead = np.load(run / "trajectory.npz")
-    assert len(ahead["actions"]) == calls[1] > int(load_torch(run / "state.pt")["step"]) == calls[0]
+    ahead, _ = sac_online.read_action_log(run / "trajectory.npz")
+    assert len(ahead) == calls[1] > int(load_torch(run / "state.pt")["step"]) == calls[0]
     resumed = train_online_sac(TINY, run, progress=False)
     a, b = load_torch(straight), load_torch(resumed)
     for key in a["actor"]:
