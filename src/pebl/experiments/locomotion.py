@@ -321,7 +321,8 @@ def summary_table(summary: list[dict]) -> str:
 
 def _curves(rows: list[dict], results: Path) -> None:
     """``curves.png``: normalised score against steps, one panel per data set, one line per
-    algorithm (mean over seeds) with a band from the lowest to the highest seed."""
+    algorithm (mean over seeds) with a band from the lowest to the highest seed; Table 7.2's
+    algorithms solid, the variants and their tagged ablations dashed."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -355,11 +356,12 @@ def _curves(rows: list[dict], results: Path) -> None:
                             for c in r["learning_curve"]
                         }
                     )
-            seed_band(ax, curves, f"C{i}", display_name(label))
+            style = "-" if label in ALGOS else "--"
+            seed_band(ax, curves, f"C{i}", display_name(label), linestyle=style)
         ax.set(title=f"{task}-{kind}", xlabel="gradient steps", ylabel="normalised score")
         steps_axis(ax)
         if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=7)
+            ax.legend(fontsize=6.5, framealpha=0.8)
     for ax in list(axes.flat)[len(panels) :]:
         ax.axis("off")
     fig.tight_layout()

@@ -50,7 +50,11 @@ def steps_axis(ax: Any) -> None:
 
 
 def seed_band(
-    ax: Any, curves: Sequence[Mapping[int, float | None]], color: str, label: str
+    ax: Any,
+    curves: Sequence[Mapping[int, float | None]],
+    color: str,
+    label: str,
+    linestyle: str = "-",
 ) -> None:
     """One algorithm's curves over seeds (step -> value each) as one line, their mean at the
     steps every seed has, in a band from the lowest to the highest seed (several seeds);
@@ -60,6 +64,12 @@ def seed_band(
     steps = sorted(set.intersection(*(set(c) for c in curves)))
     values = np.array([[c[s] for s in steps] for c in curves], dtype=float)
     n = len(curves)
-    ax.plot(steps, values.mean(0), color=color, label=f"{label} ({n} seed{'s' if n > 1 else ''})")
+    ax.plot(
+        steps,
+        values.mean(0),
+        color=color,
+        linestyle=linestyle,
+        label=f"{label} ({n} seed{'s' if n > 1 else ''})",
+    )
     if n > 1:
         ax.fill_between(steps, values.min(0), values.max(0), color=color, alpha=0.2, lw=0)
