@@ -53,8 +53,9 @@ OPTIONS = {
 
 BATCH = 256
 # The algorithms whose updates run their network maths through ``Algorithm.fast`` (all speed
-# options apply); the others (BC, Gaussian BC) ignore the options: float32 rows only.
+# options apply); Gaussian BC ignores the options: float32 rows only.
 ACCELERATED = (
+    "bc",
     "pebl_ddqn",
     "pebl_ddqn_support",
     "ddqn",
@@ -221,7 +222,7 @@ def main() -> None:
     parser.add_argument(
         "--options",
         default=",".join(OPTIONS),
-        help="speed options (BC and Gaussian BC: float32 only)",
+        help="speed options (Gaussian BC: float32 only)",
     )
     add_pause_argument(parser, "during the timed rounds only")
     args = parser.parse_args()

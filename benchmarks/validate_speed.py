@@ -55,6 +55,7 @@ CASES = [
     ("ddqn", "breakout", 0),
     ("cql_discrete", "breakout", 0),
     ("bcq", "breakout", 0),
+    ("bc", "breakout", 0),
 ]
 
 

@@ -341,3 +341,35 @@ def test_chunked_table_writes_every_chunk_in_place_with_the_chunks_values():
     assert seen == [(0, 4), (4, 8), (8, 10)]  # the last chunk stops at the rows
     with pytest.raises(ValueError, match="no rows"):
         chunked_table(compute, 0, 4)
+
+
+@pytest.mark.parametrize(
+    ("option", "tolerance"),
+    [(SpeedOptions(compile=True), 1e-4), (SpeedOptions(precision="bf16"), 0.05)],
+)
+def test_discrete_bc_runs_its_logits_under_the_speed_options(option, tolerance):
+    """BC's forward goes through ``Algorithm.fast``: compiled it is the eager update to
+    reassociation, in bf16 within bfloat16's rounding, its weights float32 either way."""
+    from pebl.data import Batch
+
+    _, cfg_cls, _ = algos.lookup("bc")
+    torch.manual_seed(0)
+    ref = algos.build("bc", (4, 10, 10), 6, cfg_cls(hidden=(16,)))
+    fast = copy.deepcopy(ref)
+    fast.set_speed(option)
+    g = torch.Generator().manual_seed(1)
+    batch = Batch(
+        obs=torch.rand(32, 4, 10, 10, generator=g) > 0.8,
+        action=torch.randint(6, (32,), generator=g),
+        next_obs=torch.rand(32, 4, 10, 10, generator=g) > 0.8,
+        reward=torch.rand(32, generator=g),
+        terminal=torch.zeros(32),
+        mask=None,
+    )
+    for _ in range(2):
+        m_ref, m_fast = ref.update(batch), fast.update(batch)
+    assert fast._fast  # the update went through the accelerated wrapper
+    rel = relative_difference(last_gradients(fast), last_gradients(ref))
+    assert rel < tolerance
+    assert abs(float(m_fast["loss"]) / float(m_ref["loss"]) - 1) < tolerance
+    assert all(p.dtype == torch.float32 for m in fast.modules() for p in m.parameters())

@@ -44,7 +44,7 @@ class BC(Algorithm):
         self.checkpointed = {"policy": self.policy, "opt": self.opt}
 
     def update(self, batch: Batch) -> dict[str, Tensor]:
-        logits = self.policy(batch.obs)
+        logits = self.fast(self.policy.forward)(batch.obs)
         loss = F.cross_entropy(logits, batch.action)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
