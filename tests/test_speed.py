@@ -154,19 +154,10 @@ def test_compiled_baseline_update_matches_eager(name):
     assert abs(float(m_fast["critic_loss"]) - float(m_ref["critic_loss"])) < 1e-4
 
 
-@pytest.mark.parametrize("name", ["ddqn", "cql_discrete", "bcq"])
-def test_compiled_discrete_baseline_update_matches_eager(name):
-    """DDQN, discrete CQL and discrete BCQ run their forward maths through one compiled
-    function (``forward_terms``): the same updates to reassociation."""
-    from pebl.data import Batch
-
-    _, cfg_cls, _ = algos.lookup(name)
-    torch.manual_seed(0)
-    ref = algos.build(name, (4, 10, 10), 6, cfg_cls(hidden=(16,), target_update_every=2))
-    fast = copy.deepcopy(ref)
-    fast.set_speed(SpeedOptions(compile=True))
+def _minatar_batch():
+    """A fixed batch of 32 MinAtar-shaped transitions (4 channels, 6 actions)."""
     g = torch.Generator().manual_seed(1)
-    batch = Batch(
+    return Batch(
         obs=torch.rand(32, 4, 10, 10, generator=g) > 0.8,
         action=torch.randint(6, (32,), generator=g),
         next_obs=torch.rand(32, 4, 10, 10, generator=g) > 0.8,
@@ -174,6 +165,18 @@ def test_compiled_discrete_baseline_update_matches_eager(name):
         terminal=(torch.rand(32, generator=g) > 0.9).float(),
         mask=None,
     )
+
+
+@pytest.mark.parametrize("name", ["ddqn", "cql_discrete", "bcq"])
+def test_compiled_discrete_baseline_update_matches_eager(name):
+    """DDQN, discrete CQL and discrete BCQ run their forward maths through one compiled
+    function (``forward_terms``): the same updates to reassociation."""
+    _, cfg_cls, _ = algos.lookup(name)
+    torch.manual_seed(0)
+    ref = algos.build(name, (4, 10, 10), 6, cfg_cls(hidden=(16,), target_update_every=2))
+    fast = copy.deepcopy(ref)
+    fast.set_speed(SpeedOptions(compile=True))
+    batch = _minatar_batch()
     for _ in range(3):  # across a target copy
         m_ref, m_fast = ref.update(batch), fast.update(batch)
     assert fast._fast  # the update went through the compiled wrapper
@@ -350,22 +353,12 @@ def test_chunked_table_writes_every_chunk_in_place_with_the_chunks_values():
 def test_discrete_bc_runs_its_logits_under_the_speed_options(option, tolerance):
     """BC's forward goes through ``Algorithm.fast``: compiled it is the eager update to
     reassociation, in bf16 within bfloat16's rounding, its weights float32 either way."""
-    from pebl.data import Batch
-
     _, cfg_cls, _ = algos.lookup("bc")
     torch.manual_seed(0)
     ref = algos.build("bc", (4, 10, 10), 6, cfg_cls(hidden=(16,)))
     fast = copy.deepcopy(ref)
     fast.set_speed(option)
-    g = torch.Generator().manual_seed(1)
-    batch = Batch(
-        obs=torch.rand(32, 4, 10, 10, generator=g) > 0.8,
-        action=torch.randint(6, (32,), generator=g),
-        next_obs=torch.rand(32, 4, 10, 10, generator=g) > 0.8,
-        reward=torch.rand(32, generator=g),
-        terminal=torch.zeros(32),
-        mask=None,
-    )
+    batch = _minatar_batch()
     for _ in range(2):
         m_ref, m_fast = ref.update(batch), fast.update(batch)
     assert fast._fast  # the update went through the accelerated wrapper
