@@ -5,6 +5,7 @@ import pytest
 
 from pebl.experiments.stats import (
     bootstrap_ci,
+    figure_legend,
     format_interval,
     seed_band,
     steps_axis,
@@ -39,4 +40,23 @@ def test_seed_band_draws_the_mean_at_shared_steps_inside_the_seeds_range():
     assert np.isnan(ax.get_lines()[1].get_ydata()[0])
     steps_axis(ax)
     assert ax.xaxis.get_major_formatter()(15_000, 0) == "15k"
+    plt.close(fig)
+
+
+def test_figure_legend_names_each_label_once_right_of_the_panels():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(8, 3))
+    axes[0].plot([0, 1], [0, 1], label="BC")
+    axes[0].plot([0, 1], [1, 0], label="DDQN")
+    axes[1].plot([0, 1], [0, 2], label="DDQN")
+    axes[1].plot([0, 1], [2, 0], label="BCQ")
+    figure_legend(fig, axes, width=0.25)
+    (legend,) = fig.legends
+    assert [t.get_text() for t in legend.get_texts()] == ["BC", "DDQN", "BCQ"]
+    assert not any(ax.get_legend() for ax in axes)  # no legend inside a panel
+    assert max(ax.get_position().x1 for ax in axes) <= 0.75 + 1e-6
     plt.close(fig)

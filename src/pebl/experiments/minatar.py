@@ -23,7 +23,7 @@ from typing import Any
 from pebl.errors import PeblError
 from pebl.experiments.grid import Grid, float_list, name_list, run_label, speed_label
 from pebl.experiments.minatar_criteria import write_criteria
-from pebl.experiments.stats import bootstrap_ci, steps_axis
+from pebl.experiments.stats import bootstrap_ci, figure_legend, steps_axis
 
 ALGOS = ("bc", "ddqn", "bcq", "cql_discrete", "pebl_ddqn")
 # Named variants a grid may add with --algos (plotted when their results exist).
@@ -36,6 +36,16 @@ COLOURS = {
     "pebl_ddqn": "tab:blue",
     "pebl_ddqn_frozen": "tab:purple",
     "pebl_ddqn_support": "tab:olive",
+}
+# legend names of the figures
+NAMES = {
+    "bc": "BC",
+    "ddqn": "DDQN",
+    "bcq": "BCQ",
+    "cql_discrete": "discrete CQL",
+    "pebl_ddqn": "PEBL DDQN (thesis)",
+    "pebl_ddqn_frozen": "PEBL DDQN, frozen prior torso",
+    "pebl_ddqn_support": "improved PEBL (pebl_ddqn_support)",
 }
 GAMES = ("breakout", "space_invaders")
 THESIS_EPSILONS = (0.0, 0.05, 0.1, 0.2, 0.33, 0.5, 0.66, 0.8, 1.0)
@@ -362,8 +372,9 @@ def _figures(summary: list[dict], results: Path) -> None:
         )
         return [list(v) for v in zip(*pts, strict=True)] if pts else None
 
-    # Figure 7.2: over-estimation vs epsilon
-    fig, axes = plt.subplots(1, len(games), figsize=(5 * len(games), 3.6), squeeze=False)
+    # Figure 7.2: over-estimation vs epsilon (the legend takes 3 inches right of the panels)
+    width = 5 * len(games) + 3.0
+    fig, axes = plt.subplots(1, len(games), figsize=(width, 3.6), squeeze=False)
     for ax, game in zip(axes[0], games, strict=True):
         for algo, key, label, style, marker, colour in [
             ("ddqn", "overestimation_mean", "DDQN", "-", "o", COLOURS["ddqn"]),
@@ -408,25 +419,22 @@ def _figures(summary: list[dict], results: Path) -> None:
                 ax.fill_between(s[0], s[2], s[3], color=colour, alpha=0.15)
         ax.axhline(0, color="k", lw=0.8)
         ax.set(title=game, xlabel="ε of the data-collection policy", ylabel="Q(s₀,a₀) − G₀")
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=8)
-    fig.tight_layout()
+    figure_legend(fig, axes[0], width=3.0 / width)
     with atomic_path(results / "overestimation.png") as tmp:
         fig.savefig(tmp, format="png", dpi=120)
     plt.close(fig)
 
-    # Figure 7.3: return vs epsilon
-    fig, axes = plt.subplots(1, len(games), figsize=(5 * len(games), 3.6), squeeze=False)
+    # Figure 7.3: return vs epsilon (the legend: 2.6 inches)
+    width = 5 * len(games) + 2.6
+    fig, axes = plt.subplots(1, len(games), figsize=(width, 3.6), squeeze=False)
     for ax, game in zip(axes[0], games, strict=True):
         for algo in ALGOS + VARIANTS:
             s = series(game, algo, "return_mean")
             if s:
-                ax.plot(s[0], s[1], marker="o", color=COLOURS[algo], label=algo)
+                ax.plot(s[0], s[1], marker="o", color=COLOURS[algo], label=NAMES[algo])
                 ax.fill_between(s[0], s[2], s[3], color=COLOURS[algo], alpha=0.15)
         ax.set(title=game, xlabel="ε of the data-collection policy", ylabel="return")
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=8)
-    fig.tight_layout()
+    figure_legend(fig, axes[0], width=2.6 / width)
     with atomic_path(results / "returns.png") as tmp:
         fig.savefig(tmp, format="png", dpi=120)
     plt.close(fig)
