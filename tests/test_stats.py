@@ -54,7 +54,7 @@ def test_figure_legend_names_each_label_once_right_of_the_panels():
     axes[0].plot([0, 1], [1, 0], label="DDQN")
     axes[1].plot([0, 1], [0, 2], label="DDQN")
     axes[1].plot([0, 1], [2, 0], label="BCQ")
-    figure_legend(fig, axes, width=0.25)
+    figure_legend(fig, axes, inches=2.0)  # a quarter of the 8-inch figure
     (legend,) = fig.legends
     assert [t.get_text() for t in legend.get_texts()] == ["BC", "DDQN", "BCQ"]
     assert not any(ax.get_legend() for ax in axes)  # no legend inside a panel

@@ -373,31 +373,17 @@ def _figures(summary: list[dict], results: Path) -> None:
         return [list(v) for v in zip(*pts, strict=True)] if pts else None
 
     # Figure 7.2: over-estimation vs epsilon (the legend takes 3 inches right of the panels)
-    width = 5 * len(games) + 3.0
-    fig, axes = plt.subplots(1, len(games), figsize=(width, 3.6), squeeze=False)
+    fig, axes = plt.subplots(1, len(games), figsize=(5 * len(games) + 3.0, 3.6), squeeze=False)
     for ax, game in zip(axes[0], games, strict=True):
-        for algo, key, label, style, marker, colour in [
-            ("ddqn", "overestimation_mean", "DDQN", "-", "o", COLOURS["ddqn"]),
-            (
-                "pebl_ddqn",
-                "overestimation_mean",
-                "PEBL DDQN (thesis), ensemble mean",
-                "-",
-                "o",
-                COLOURS["pebl_ddqn"],
-            ),
-            (
-                "pebl_ddqn",
-                "overestimation_lower",
-                "PEBL DDQN (thesis), lower bound",
-                "--",
-                "s",
-                "tab:cyan",
-            ),
+        # (algo, statistic, what of the ensemble the line shows, style, marker, colour)
+        for algo, key, which, style, marker, colour in [
+            ("ddqn", "overestimation_mean", "", "-", "o", COLOURS["ddqn"]),
+            ("pebl_ddqn", "overestimation_mean", ", ensemble mean", "-", "o", COLOURS["pebl_ddqn"]),
+            ("pebl_ddqn", "overestimation_lower", ", lower bound", "--", "s", "tab:cyan"),
             (
                 "pebl_ddqn_frozen",
                 "overestimation_mean",
-                "PEBL DDQN, frozen prior torso, mean",
+                ", mean",
                 "-",
                 "^",
                 COLOURS["pebl_ddqn_frozen"],
@@ -405,35 +391,28 @@ def _figures(summary: list[dict], results: Path) -> None:
             (
                 "pebl_ddqn_support",
                 "overestimation_mean",
-                "improved PEBL (pebl_ddqn_support), mean",
+                ", mean",
                 "-",
                 "D",
                 COLOURS["pebl_ddqn_support"],
             ),
-            ("bcq", "overestimation_mean", "BCQ", ":", "o", COLOURS["bcq"]),
-            (
-                "cql_discrete",
-                "overestimation_mean",
-                "discrete CQL",
-                ":",
-                "o",
-                COLOURS["cql_discrete"],
-            ),
+            ("bcq", "overestimation_mean", "", ":", "o", COLOURS["bcq"]),
+            ("cql_discrete", "overestimation_mean", "", ":", "o", COLOURS["cql_discrete"]),
         ]:
+            label = NAMES[algo] + which
             s = series(game, algo, key)
             if s:
                 ax.plot(s[0], s[1], style, marker=marker, color=colour, label=label)
                 ax.fill_between(s[0], s[2], s[3], color=colour, alpha=0.15)
         ax.axhline(0, color="k", lw=0.8)
         ax.set(title=game, xlabel="ε of the data-collection policy", ylabel="Q(s₀,a₀) − G₀")
-    figure_legend(fig, axes[0], width=3.0 / width)
+    figure_legend(fig, axes[0], inches=3.0)
     with atomic_path(results / "overestimation.png") as tmp:
         fig.savefig(tmp, format="png", dpi=120)
     plt.close(fig)
 
     # Figure 7.3: return vs epsilon (the legend: 2.6 inches)
-    width = 5 * len(games) + 2.6
-    fig, axes = plt.subplots(1, len(games), figsize=(width, 3.6), squeeze=False)
+    fig, axes = plt.subplots(1, len(games), figsize=(5 * len(games) + 2.6, 3.6), squeeze=False)
     for ax, game in zip(axes[0], games, strict=True):
         for algo in ALGOS + VARIANTS:
             s = series(game, algo, "return_mean")
@@ -441,7 +420,7 @@ def _figures(summary: list[dict], results: Path) -> None:
                 ax.plot(s[0], s[1], marker="o", color=COLOURS[algo], label=NAMES[algo])
                 ax.fill_between(s[0], s[2], s[3], color=COLOURS[algo], alpha=0.15)
         ax.set(title=game, xlabel="ε of the data-collection policy", ylabel="return")
-    figure_legend(fig, axes[0], width=2.6 / width)
+    figure_legend(fig, axes[0], inches=2.6)
     with atomic_path(results / "returns.png") as tmp:
         fig.savefig(tmp, format="png", dpi=120)
     plt.close(fig)

@@ -49,16 +49,17 @@ def steps_axis(ax: Any) -> None:
     ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:g}k" if x else "0"))
 
 
-def figure_legend(fig: Any, axes: Any, width: float = 0.24) -> None:
-    """One legend for a figure's panels, right of them (each label once, in order of first
-    appearance), so it covers no panel's data; the panels take the rest of the width."""
+def figure_legend(fig: Any, axes: Any, inches: float) -> None:
+    """One legend for a figure's panels, in the rightmost ``inches`` of the figure (each
+    label once, in order of first appearance), so it covers no panel's data; the panels
+    take the rest of the width."""
     handles: dict[str, Any] = {}
     for ax in axes:
         for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
             handles.setdefault(label, handle)
     if handles:
         fig.legend(handles.values(), handles.keys(), loc="center right", fontsize=8)
-    fig.tight_layout(rect=(0, 0, 1 - width if handles else 1, 1))
+    fig.tight_layout(rect=(0, 0, 1 - inches / fig.get_figwidth() if handles else 1, 1))
 
 
 def seed_band(
