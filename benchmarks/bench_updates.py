@@ -103,7 +103,9 @@ def attach_data_set(algo, batch: Batch, shape: str, n: int = 50_000) -> None:
     """A 50k-transition data set holding the batch's rows at random positions, attached to the
     algorithm: PEBL DDQN with ``prior_torso=frozen`` and PEBL SAC with ``cache_data_priors``
     gather their priors from a table over it (built here, before timing) instead of
-    evaluating them; with ``imitation_torso=own`` its behaviour model holds out some of its
+    evaluating them; PEBL DDQN with ``cache_target`` gathers its target values from a table
+    over it, rebuilt every ``target_update_every`` updates as in a run; with
+    ``imitation_torso=own`` its behaviour model holds out some of its
     rows and checks its loss on them every ``imitation_check_every`` updates, as in a run."""
     obs_shape, actions = SHAPES[shape]
     g = torch.Generator().manual_seed(1)
@@ -134,7 +136,7 @@ def attach_data_set(algo, batch: Batch, shape: str, n: int = 50_000) -> None:
 
 def build_case(name: str, shape: str, overrides: dict, device: str = "cpu") -> tuple:
     """The algorithm (seed 0, eager float32) and its fixed batch for one benchmark case; the
-    frozen-prior variant gets its data set and prior table attached."""
+    frozen-prior variant, cached priors or target and `own` imitation get a data set attached."""
     _, config_cls, _ = algos.lookup(name)
     config = config_cls(**overrides)
     torch.manual_seed(0)
@@ -145,6 +147,7 @@ def build_case(name: str, shape: str, overrides: dict, device: str = "cpu") -> t
         overrides.get("prior_torso") == "frozen"
         or overrides.get("cache_data_priors")
         or overrides.get("imitation_torso") == "own"
+        or overrides.get("cache_target")
     ):
         attach_data_set(algo, batch, shape)
     return algo, batch
@@ -233,8 +236,10 @@ def main() -> None:
     cases = []
     for name, shape, o in [
         ("pebl_ddqn", "breakout", {"heads": 10}),
+        ("pebl_ddqn", "breakout", {"heads": 10, "cache_target": True}),
         ("pebl_ddqn", "breakout", {"heads": 10, "prior_torso": "frozen"}),
         ("pebl_ddqn_support", "breakout", {"heads": 10}),
+        ("pebl_ddqn_support", "breakout", {"heads": 10, "cache_target": True}),
         ("pebl_ddqn_support", "breakout", {"heads": 10, "imitation_torso": "own"}),
         ("ddqn", "breakout", {}),
         ("cql_discrete", "breakout", {}),
@@ -292,6 +297,8 @@ def main() -> None:
             if r.get("cache_data_priors")
             else "own G"
             if r.get("imitation_torso") == "own"
+            else "target"
+            if r.get("cache_target")
             else r.get("activation", "")
         )
         print(
