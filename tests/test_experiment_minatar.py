@@ -370,3 +370,45 @@ def test_plan_rows_name_each_runs_state(tmp_path):
         "started: step 300 of 1000",
         "to run",
     ]
+
+
+def test_value_table_reads_each_fifth_of_a_runs_metrics(tmp_path):
+    """``values.md`` sets a run's Q on the data's actions at each fifth of its steps beside its
+    estimate, G0 and over-estimation; a run without metrics, or whose metrics miss one of
+    those steps, gets no row, and with no row there is no file."""
+    from pebl.experiments.minatar import write_value_table
+
+    def result(algo, seed):
+        return {
+            "algo": algo,
+            "env": "minatar:breakout",
+            "seed": seed,
+            "gradient_steps": 1000,
+            "return_mean": 4.5,
+            "overestimation": {
+                "mean": -1.25,
+                "lower_bound": -1.5,
+                "value_estimate_mean": 2.0,
+                "discounted_return_mean": 3.25,
+            },
+            "dataset": {"epsilon": 0.2},
+            "identity": {"config": {}},
+        }
+
+    (tmp_path / "metrics").mkdir()
+    lines = ["step,q_data_mean,sigma_data"] + [
+        f"{s},{s / 100},{s / 10000}" for s in range(100, 1001, 100)
+    ]
+    (tmp_path / "metrics" / "breakout_pebl_ddqn_eps0.2_seed0.csv").write_text("\n".join(lines))
+    gaps = ["step,q_data_mean"] + [f"{s},1.0" for s in (100, 300, 500)]
+    (tmp_path / "metrics" / "breakout_ddqn_eps0.2_seed1.csv").write_text("\n".join(gaps))
+    rows = [result("pebl_ddqn", 0), result("ddqn", 1), result("bcq", 0)]  # bcq: no metrics
+    assert write_value_table(rows, tmp_path) == 1
+    table = (tmp_path / "values.md").read_text()
+    assert (
+        "| breakout | 0.2 | 0 | pebl_ddqn | 1000 | 2.00 / 4.00 / 6.00 / 8.00 / 10.00 | 0.100 | "
+        "4.50 | 2.00 | 3.25 | -1.25 | -1.50 |"
+    ) in table
+    assert "| ddqn |" not in table and "| bcq |" not in table
+    assert write_value_table([result("bcq", 0)], tmp_path / "none") == 0
+    assert not (tmp_path / "none" / "values.md").exists()

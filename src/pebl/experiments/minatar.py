@@ -177,7 +177,9 @@ def load_results(results: Path) -> list[dict]:
 
 
 def aggregate(results: Path) -> dict:
-    """Write ``summary.json``, ``summary.md`` and the two figures from ``results/runs/*.json``."""
+    """Write ``summary.json``, ``summary.md``, the figures and the tables beside them
+    (``by_label.md``, ``criteria.md``, ``by_length.md``, ``values.md``) from
+    ``results/runs/*.json`` and ``results/metrics/*.csv``."""
     from pebl.io import atomic_path, write_json
 
     rows = load_results(results)
@@ -239,7 +241,14 @@ def aggregate(results: Path) -> dict:
     _value_curves(rows, results)
     judged = write_criteria(rows, results)
     paired = write_length_table(rows, results)
-    return {"cells": len(summary), "runs": len(rows), "criteria": judged, "by_length": paired}
+    valued = write_value_table(rows, results)
+    return {
+        "cells": len(summary),
+        "runs": len(rows),
+        "criteria": judged,
+        "by_length": paired,
+        "values": valued,
+    }
 
 
 #: settings that compute the same function another way (speed only): two runs that differ in
@@ -329,6 +338,78 @@ def write_length_table(rows: list[dict], results: Path) -> int:
     with atomic_path(results / "by_length.md") as tmp:
         tmp.write_text("\n".join(lines) + "\n")
     return len(paired)
+
+
+#: points of a run's training at which ``values.md`` reads the value on the data's actions
+VALUE_POINTS = 5
+
+
+def write_value_table(rows: list[dict], results: Path) -> int:
+    """``values.md``: each value-based run's value on the data's actions (``q_data_mean`` of
+    its ``metrics/<run>.csv``) at each fifth of its gradient steps, its σ on them at the end,
+    and beside them its return, its start-state estimate, the discounted return G0 and the
+    over-estimation (the ensemble mean's, and the lower bound's where there is one). Runs
+    without metrics or an over-estimation are left out; returns the number of rows (no file
+    when there are none)."""
+    import csv
+
+    from pebl.io import atomic_path
+
+    order = {name: i for i, name in enumerate((*ALGOS, *VARIANTS))}
+    entries = []
+    for r in rows:
+        over = r.get("overestimation")
+        game, eps = r["env"].partition(":")[2], float(r["dataset"]["epsilon"])
+        label = run_label(r)
+        path = results / "metrics" / f"{run_name(game, label, eps, r['seed'])}.csv"
+        if not over or not path.exists():
+            continue
+        with path.open() as f:
+            logged = {int(row["step"]): row for row in csv.DictReader(f) if row.get("q_data_mean")}
+        steps = int(r["gradient_steps"])
+        points = [round(k * steps / VALUE_POINTS) for k in range(1, VALUE_POINTS + 1)]
+        if not logged or any(p not in logged for p in points):
+            continue  # a run logged at other steps (or unfinished): no row rather than a wrong one
+        values = [float(logged[p]["q_data_mean"]) for p in points]
+        sigma = logged[points[-1]].get("sigma_data")
+        entries.append(
+            ((game, eps, r["seed"], order.get(r["algo"], len(order)), label), r, values, sigma)
+        )
+    if not entries:
+        return 0
+
+    def num(x: float | None, sign: bool = False) -> str:
+        if x is None:
+            return "—"
+        return f"{x:+.2f}" if sign else f"{x:.2f}"
+
+    lines = [
+        f"# {results.name}: value estimates against returns",
+        "",
+        "Written by `pebl plot minatar` from `runs/*.json` and `metrics/*.csv`. Q on the data's",
+        "actions is the training batches' ensemble (or network) mean at each fifth of the run's",
+        "gradient steps; σ is the ensemble's spread there at the last step. The estimate is the",
+        "value at the start states of the evaluation episodes, G₀ their discounted return, and",
+        "the over-estimation the estimate minus G₀ (of the ensemble mean; of the lower bound",
+        "μ − C_π σ in the last column).",
+        "",
+        "| game | ε | seed | label | steps | Q on the data's actions at 1/5 … 5/5 | σ at the end | "
+        "return | estimate at s₀ | G₀ | over-estimation | lower bound |",
+        "|---|---:|---:|---|---:|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for (game, eps, seed, _, label), r, values, sigma in sorted(entries, key=lambda e: e[0]):
+        over = r["overestimation"]
+        lines.append(
+            f"| {game} | {eps:g} | {seed} | {label} | {r['gradient_steps']} | "
+            f"{' / '.join(f'{v:.2f}' for v in values)} | "
+            f"{'—' if sigma in (None, '') else f'{float(sigma):.3f}'} | "
+            f"{float(r['return_mean']):.2f} | {num(over.get('value_estimate_mean'))} | "
+            f"{num(over.get('discounted_return_mean'))} | {num(over.get('mean'), True)} | "
+            f"{num(over.get('lower_bound'), True)} |"
+        )
+    with atomic_path(results / "values.md") as tmp:
+        tmp.write_text("\n".join(lines) + "\n")
+    return len(entries)
 
 
 def label_table(summary: list[dict]) -> str:
