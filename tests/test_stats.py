@@ -18,6 +18,8 @@ def test_bootstrap_of_one_value_is_that_point_and_of_several_brackets_the_mean()
     mean, low, high = bootstrap_ci([1.0, 2.0, 6.0])
     assert mean == 3.0 and 1.0 <= low < mean < high <= 6.0
     assert format_interval((3.0, 3.0, 3.0)) == "3.00"
+    assert format_interval((0.31, 0.31, 0.31), signed=True) == "+0.31"
+    assert format_interval((-0.5, -1.0, 0.25), signed=True) == "-0.50 [-1.00, +0.25]"
     assert steps_text([15_000, 75_000]) == "15 000/75 000"
 
 

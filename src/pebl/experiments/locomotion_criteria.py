@@ -259,9 +259,8 @@ def _table(cells: list[dict]) -> list[str]:
             if c["base_score"] is not None and c["base_seeds"] != c["seeds"]:
                 base += f" (seeds {','.join(map(str, c['base_seeds']))})"
         else:
-            test = (
-                f"≥ {c['threshold']:.1f} (paired difference {format_interval(c['difference'], 1)})"
-            )
+            difference = format_interval(c["difference"], 1, signed=True)
+            test = f"≥ {c['threshold']:.1f} (paired difference {difference})"
         lines.append(
             f"| {c['task']} | {c['kind']} | {','.join(map(str, c['seeds']))} | {c['role']} | "
             f"{format_interval(c['score'], 1)} | {base} | {test} | {_verdict(c)} |"

@@ -224,14 +224,14 @@ def _table(cells: list[dict]) -> list[str]:
         seeds = ",".join(map(str, c["seeds"]))
         if c.get("seeds_left_out"):
             seeds += f" (not {','.join(map(str, c['seeds_left_out']))})"
-        gap = format_interval([c["gap"], *c["gap_ci95"]])  # the paired difference's interval
+        gap = format_interval([c["gap"], *c["gap_ci95"]], signed=True)  # the paired difference
         lines.append(
             f"| {c['game']} | {c['epsilon']:g} | {seeds} | {c['role']} | "
             f"{format_interval(c['return'])} | {c['best_baseline']} "
             f"{format_interval(c['best_return'])}"
             f"{missing} | {gap}{rel_text} | {'yes' if c['return_holds'] else '**no**'}"
             f"{' (unsettled)' if c['return_unsettled'] else ''} | "
-            f"{format_interval(c['overestimation'])} | "
+            f"{format_interval(c['overestimation'], signed=True)} | "
             f"{'yes' if c['overestimation_holds'] else '**no**'}"
             f"{' (unsettled)' if c['overestimation_unsettled'] else ''} "
             f"| {thesis} |"

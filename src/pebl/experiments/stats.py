@@ -25,15 +25,17 @@ def bootstrap_ci(
     return float(x.mean()), float(np.quantile(means, alpha)), float(np.quantile(means, 1 - alpha))
 
 
-def format_interval(v: Sequence[float] | None, digits: int = 2) -> str:
+def format_interval(v: Sequence[float] | None, digits: int = 2, signed: bool = False) -> str:
     """``mean [low, high]`` of a ``bootstrap_ci`` triple; the mean alone where the interval is
-    one point (one seed); a dash for ``None``."""
+    one point (one seed); a dash for ``None``. ``signed``: every number with its sign (a
+    difference such as an over-estimation)."""
     if v is None:
         return "—"
     mean, low, high = v
+    form = f"{'+' if signed else ''}.{digits}f"
     if low == high:
-        return f"{mean:.{digits}f}"
-    return f"{mean:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
+        return f"{mean:{form}}"
+    return f"{mean:{form}} [{low:{form}}, {high:{form}}]"
 
 
 def steps_text(steps: Sequence[int]) -> str:
