@@ -241,6 +241,11 @@ def main() -> None:
         ("pebl_ddqn_support", "breakout", {"heads": 10}),
         ("pebl_ddqn_support", "breakout", {"heads": 10, "cache_target": True}),
         ("pebl_ddqn_support", "breakout", {"heads": 10, "imitation_torso": "own"}),
+        (
+            "pebl_ddqn_support",
+            "breakout",
+            {"heads": 10, "imitation_torso": "own", "cache_target": True},
+        ),
         ("ddqn", "breakout", {}),
         ("cql_discrete", "breakout", {}),
         ("bcq", "breakout", {}),
@@ -295,7 +300,7 @@ def main() -> None:
             if r.get("prior_torso") == "frozen"
             else "cached"
             if r.get("cache_data_priors")
-            else "own G"
+            else ("own G+t" if r.get("cache_target") else "own G")
             if r.get("imitation_torso") == "own"
             else "target"
             if r.get("cache_target")

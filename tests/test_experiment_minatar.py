@@ -412,3 +412,5 @@ def test_value_table_reads_each_fifth_of_a_runs_metrics(tmp_path):
     assert "| ddqn |" not in table and "| bcq |" not in table
     assert write_value_table([result("bcq", 0)], tmp_path / "none") == 0
     assert not (tmp_path / "none" / "values.md").exists()
+    assert write_value_table([result("bcq", 0)], tmp_path) == 0  # its runs gone: no stale table
+    assert not (tmp_path / "values.md").exists()

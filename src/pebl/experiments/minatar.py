@@ -349,8 +349,8 @@ def write_value_table(rows: list[dict], results: Path) -> int:
     its ``metrics/<run>.csv``) at each fifth of its gradient steps, its σ on them at the end,
     and beside them its return, its start-state estimate, the discounted return G0 and the
     over-estimation (the ensemble mean's, and the lower bound's where there is one). Runs
-    without metrics or an over-estimation are left out; returns the number of rows (no file
-    when there are none)."""
+    without metrics or an over-estimation, or whose metrics lack one of those steps, are left
+    out; returns the number of rows (with none, no file: an older one is removed)."""
     import csv
 
     from pebl.io import atomic_path
@@ -376,6 +376,7 @@ def write_value_table(rows: list[dict], results: Path) -> int:
             ((game, eps, r["seed"], order.get(r["algo"], len(order)), label), r, values, sigma)
         )
     if not entries:
+        (results / "values.md").unlink(missing_ok=True)  # no stale table
         return 0
 
     def num(x: float | None, sign: bool = False) -> str:
