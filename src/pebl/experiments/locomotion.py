@@ -26,7 +26,7 @@ from pebl.errors import PeblError
 from pebl.experiments.grid import TAG_PATTERN, Grid, name_list, run_label, speed_label
 from pebl.experiments.locomotion_criteria import task_and_kind, write_criteria
 from pebl.experiments.locomotion_experts import write_expert_curves
-from pebl.experiments.stats import bootstrap_ci, seed_band, steps_axis
+from pebl.experiments.stats import bootstrap_ci, figure_legend, seed_band, steps_axis
 
 TASKS = ("halfcheetah", "hopper", "walker2d")
 KINDS = ("random", "medium", "medium-replay", "expert")
@@ -342,6 +342,7 @@ def _curves(rows: list[dict], results: Path) -> None:
     tagged = sorted({run_label(r) for r in rows} - set(ALGOS + VARIANTS), key=_label_order)
     labels = [*ALGOS, *VARIANTS, *tagged]
     for ax, (task, kind) in zip(axes.flat, panels, strict=False):
+        counts = []  # seeds of each line in this panel (its title says them)
         for i, label in enumerate(labels):
             curves = []
             for r in rows:
@@ -357,14 +358,20 @@ def _curves(rows: list[dict], results: Path) -> None:
                         }
                     )
             style = "-" if label in ALGOS else "--"
-            seed_band(ax, curves, f"C{i}", display_name(label), linestyle=style)
-        ax.set(title=f"{task}-{kind}", xlabel="gradient steps", ylabel="normalised score")
+            n = seed_band(
+                ax, curves, f"C{i}", display_name(label), linestyle=style, count_in_label=False
+            )
+            counts += [n] if n else []
+        low, high = min(counts, default=0), max(counts, default=0)
+        seeds = f"{low}" if low == high else f"{low}-{high}"
+        title = f"{task}-{kind} ({seeds} seed{'' if high == 1 else 's'} a line)"
+        ax.set(title=title, xlabel="gradient steps", ylabel="normalised score")
         steps_axis(ax)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=6.5, framealpha=0.8)
     for ax in list(axes.flat)[len(panels) :]:
         ax.axis("off")
-    fig.tight_layout()
+    # one legend beside the panels (the same colours and styles in every panel), so that it
+    # covers no curve
+    figure_legend(fig, list(axes.flat)[: len(panels)], 2.0)
     with atomic_path(results / "curves.png") as tmp:
         fig.savefig(tmp, format="png", dpi=110)
     plt.close(fig)

@@ -70,12 +70,14 @@ def seed_band(
     color: str,
     label: str,
     linestyle: str = "-",
-) -> None:
+    count_in_label: bool = True,
+) -> int:
     """One algorithm's curves over seeds (step -> value each) as one line, their mean at the
     steps every seed has, in a band from the lowest to the highest seed (several seeds);
-    ``label`` gets the seed count; a missing value (None) is a gap."""
+    ``label`` gets the seed count unless ``count_in_label`` is off (a legend shared by panels
+    whose counts differ); a missing value (None) is a gap. Returns the number of seeds."""
     if not curves:
-        return
+        return 0
     steps = sorted(set.intersection(*(set(c) for c in curves)))
     values = np.array([[c[s] for s in steps] for c in curves], dtype=float)
     n = len(curves)
@@ -84,7 +86,8 @@ def seed_band(
         values.mean(0),
         color=color,
         linestyle=linestyle,
-        label=f"{label} ({n} seed{'s' if n > 1 else ''})",
+        label=f"{label} ({n} seed{'s' if n > 1 else ''})" if count_in_label else label,
     )
     if n > 1:
         ax.fill_between(steps, values.min(0), values.max(0), color=color, alpha=0.2, lw=0)
+    return n
