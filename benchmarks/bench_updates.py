@@ -134,11 +134,19 @@ def attach_data_set(algo, batch: Batch, shape: str, n: int = 50_000) -> None:
     algo.update(batch)  # builds the table
 
 
+#: a benchmark-only case setting (not a config field): the `own` behaviour model as it is
+#: once its early stop has fired (no gradient, no Adam step; with ``cache_target`` its logits
+#: come from a table), for most of a 75k run
+STOPPED = "stopped_imitation"
+
+
 def build_case(name: str, shape: str, overrides: dict, device: str = "cpu") -> tuple:
     """The algorithm (seed 0, eager float32) and its fixed batch for one benchmark case; the
-    frozen-prior variant, cached priors or target and `own` imitation get a data set attached."""
+    frozen-prior variant, cached priors or target and `own` imitation get a data set attached;
+    ``stopped_imitation``: the `own` behaviour model stopped before the first update."""
     _, config_cls, _ = algos.lookup(name)
-    config = config_cls(**overrides)
+    stopped = bool(overrides.get(STOPPED))
+    config = config_cls(**{k: v for k, v in overrides.items() if k != STOPPED})
     torch.manual_seed(0)
     obs_shape, actions = SHAPES[shape]
     algo = algos.build(name, obs_shape, actions, config, device=device)
@@ -149,6 +157,9 @@ def build_case(name: str, shape: str, overrides: dict, device: str = "cpu") -> t
         or overrides.get("imitation_torso") == "own"
         or overrides.get("cache_target")
     ):
+        if stopped:  # before the data set's first update: the table is built from the stopped G
+            algo.imitation_stopped.fill_(True)
+            algo.q.imitation.requires_grad_(False)
         attach_data_set(algo, batch, shape)
     return algo, batch
 
@@ -246,6 +257,11 @@ def main() -> None:
             "breakout",
             {"heads": 10, "imitation_torso": "own", "cache_target": True},
         ),
+        (
+            "pebl_ddqn_support",
+            "breakout",
+            {"heads": 10, "imitation_torso": "own", "cache_target": True, STOPPED: True},
+        ),
         ("ddqn", "breakout", {}),
         ("cql_discrete", "breakout", {}),
         ("bcq", "breakout", {}),
@@ -300,7 +316,7 @@ def main() -> None:
             if r.get("prior_torso") == "frozen"
             else "cached"
             if r.get("cache_data_priors")
-            else ("own G+t" if r.get("cache_target") else "own G")
+            else ("G stop" if r.get(STOPPED) else "own G+t" if r.get("cache_target") else "own G")
             if r.get("imitation_torso") == "own"
             else "target"
             if r.get("cache_target")

@@ -66,7 +66,7 @@ class Fixed(torch.nn.Module):
     def forward(self, obs, prior=None):
         return self.values
 
-    def values_and_logits(self, obs, prior=None):
+    def values_and_logits(self, obs, prior=None, logits=None):
         return self.values, None
 
 
@@ -409,8 +409,8 @@ class FixedWithLogits(torch.nn.Module):
         super().__init__()
         self.values, self.logits = values, logits
 
-    def values_and_logits(self, obs, prior=None):
-        return self.values, self.logits
+    def values_and_logits(self, obs, prior=None, logits=None):
+        return self.values, self.logits if logits is None else logits
 
     def forward(self, obs, prior=None):
         return self.values
@@ -646,6 +646,48 @@ def test_a_stopped_imitation_network_no_longer_changes_while_the_heads_learn():
     assert any(not torch.equal(a, b) for a, b in zip(heads, algo.params, strict=True))
     assert torch.isfinite(metrics["imitation_loss"])  # still reported
     assert metrics["imitation_stopped"] == 1.0
+
+
+def test_a_stopped_imitation_networks_logits_come_from_a_table_with_cache_target():
+    """cache_target with G on its own network: once G has stopped, its logits at the data's s
+    and s' are gathered from a table built once, and the updates are the ones G run every
+    step gives, through a reload (which builds the table again); while G learns, none."""
+    from pebl.data import Sampler
+
+    data = _transitions()
+    cfg = {"imitation_check_every": 2, "imitation_patience": 1, "learning_rate": 1e-2}
+    torch.manual_seed(3)
+    cached = PeblDDQN(OBS, 6, _own(cache_target=True, **cfg))
+    plain = PeblDDQN(OBS, 6, _own(**cfg))
+    plain.load_state_dict(cached.state_dict())
+    cached.attach_data(data)
+    plain.attach_data(data)
+    sampler = Sampler(data, 16, seed=0, masks=torch.ones(60, 3, dtype=torch.bool))
+    tabled = 0
+    for step in range(40):
+        batch = sampler.sample()
+        logits, logits_next = cached.cached_logits(batch.index)
+        if bool(cached.imitation_stopped):
+            assert cached.q.imitation is not None and logits is not None
+            torch.testing.assert_close(logits, cached.q.imitation(batch.obs))
+            torch.testing.assert_close(logits_next, cached.q.imitation(batch.next_obs))
+            tabled += 1
+        else:
+            assert logits is None and logits_next is None and cached._logits_table is None
+        if step == 30:  # a resumed process: the table is built again from the loaded G
+            again = PeblDDQN(OBS, 6, _own(cache_target=True, **cfg))
+            again.load_state_dict(cached.state_dict())
+            again.attach_data(data)
+            assert again._logits_table is None
+            cached = again
+        m_cached, m_plain = cached.update(batch), plain.update(batch)
+        for key in ("loss", "target_mean", "imitation_loss"):
+            torch.testing.assert_close(m_cached[key], m_plain[key], rtol=1e-5, atol=1e-6)
+    assert tabled >= 10, "the test should run past G's stop"
+    for a, b in zip(cached.q.parameters(), plain.q.parameters(), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    # a hand-made batch (no rows of the data set): G runs
+    assert cached.cached_logits(None) == (None, None)
 
 
 def test_own_imitation_resumes_exactly_from_a_state_dict():

@@ -56,8 +56,12 @@ its values at the data set's s' are constants in between. With it, they are comp
 whole attached data set after each target update (chunks of 4096 states, under the same speed
 options) and gathered per batch, instead of a target forward pass on every batch: the same
 function, one forward pass of the data set per ``target_update_every`` steps (50 000 states per
-1 000 steps on MinAtar against 256 000) in place of one per step. Rounding may differ in the
-last bits (another batch size).
+1 000 steps on MinAtar against 256 000) in place of one per step. With ``imitation_torso =
+"own"``, once G has stopped its logits at the data set's s and s' are constants too, and
+``cache_target`` gathers them from a table built once (at the first update after the stop,
+and again after a resume) instead of running G at s and s' every step (``benchmarks/README.md``:
+a stopped G's update 8.8 % faster than a learning one's in compile+bf16). Rounding may differ
+in the last bits (another batch size).
 
 ``prior_torso``: "shared" (default, the reference code) lets the priors read the trainable
 torso's features; "frozen" gives them their own frozen torso (a named variant,
@@ -231,6 +235,7 @@ class PeblDDQN(Algorithm):
         self.updates = torch.zeros((), dtype=torch.long)
         self._target_table: Tensor | None = None  # cache_target: [H, N, A] at the data's s'
         self._target_version: int | None = None  # the target update the table belongs to
+        self._logits_table: Tensor | None = None  # cache_target, stopped G: [2, N, A] at s, s'
         self.checkpointed = {
             "q": self.q,
             "q_target": self.q_target,
@@ -270,12 +275,14 @@ class PeblDDQN(Algorithm):
         c_pi: Tensor,
         prior_next: Tensor | None = None,
         target_next: Tensor | None = None,
+        logits_next: Tensor | None = None,
     ) -> Tensor:
         """Target heads' values ``[H, B]`` at ``a* = argmax_a [mu - C_pi sigma]`` (online net).
         ``prior_next``: the frozen priors' values at s' (the target net's priors are the same
         constants), when known; ``target_next``: the target net's values ``[H, B, A]`` at s',
-        when known (``cache_target``)."""
-        next_online, next_logits = self.q.values_and_logits(next_obs, prior_next)
+        when known (``cache_target``); ``logits_next``: G's logits at s', when known (a
+        stopped G's, ``cache_target``)."""
+        next_online, next_logits = self.q.values_and_logits(next_obs, prior_next, logits_next)
         next_action = self.pessimistic(next_online, c_pi, next_logits).argmax(-1)
         next_q = self.q_target(next_obs, prior_next) if target_next is None else target_next
         idx = next_action.view(1, -1, 1).expand(next_q.shape[0], -1, 1)
@@ -299,12 +306,16 @@ class PeblDDQN(Algorithm):
         prior: Tensor | None = None,
         prior_next: Tensor | None = None,
         target_next: Tensor | None = None,
+        logits: Tensor | None = None,
+        logits_next: Tensor | None = None,
     ) -> tuple[Tensor, Tensor | None, Tensor]:
         """Every network evaluation of one step (compilable): Q(s, .) ``[H, B, A]`` and the
         imitation logits at s (None without the support filter) with their graph, and the
-        target heads' values at s' ``[H, B]`` without."""
-        q_all, logits = self.q.values_and_logits(obs, prior)
-        return q_all, logits, self.next_state_values(next_obs, c_pi, prior_next, target_next)
+        target heads' values at s' ``[H, B]`` without. ``logits`` / ``logits_next``: a
+        stopped G's logits at s and s', when known (``cached_logits``)."""
+        q_all, logits = self.q.values_and_logits(obs, prior, logits)
+        next_q = self.next_state_values(next_obs, c_pi, prior_next, target_next, logits_next)
+        return q_all, logits, next_q
 
     def target_values(self, next_obs: Tensor, prior_next: Tensor | None) -> Tensor:
         """The target network's values ``[H, B, A]`` (compilable: one chunk of the table)."""
@@ -333,9 +344,40 @@ class PeblDDQN(Algorithm):
         assert self._target_table is not None
         return self._target_table[:, index]
 
+    @torch.no_grad()
+    def cached_logits(self, index: Tensor | None) -> tuple[Tensor | None, Tensor | None]:
+        """A stopped G's logits at the batch's s and s' ``[B, A]`` each, from a table of the
+        attached data set built once G has stopped (``cache_target`` with ``imitation_torso
+        = "own"``); ``(None, None)`` while G learns, and where not cached (option off, no data
+        attached, hand-made batch)."""
+        if (
+            not (self.config.cache_target and self.own_imitation)
+            or index is None
+            or self._data is None
+            or not bool(self.imitation_stopped)
+        ):
+            return None, None
+        if self._logits_table is None:
+            data, net = self._data, self.fast(self.behaviour_logits)
+
+            def compute(rows: slice) -> Tensor:
+                obs = data.observations[rows].to(self.device)
+                next_obs = data.next_observations[rows].to(self.device)
+                return torch.stack((net(obs), net(next_obs)))
+
+            self._logits_table = chunked_table(compute, len(data), 4096)
+        return self._logits_table[0, index], self._logits_table[1, index]
+
+    def behaviour_logits(self, obs: Tensor) -> Tensor:
+        """G's logits ``[B, A]`` (compilable: one chunk of the stopped G's table)."""
+        logits = self.q.logits(obs)
+        assert logits is not None
+        return logits
+
     def attach_data(self, data: Transitions) -> None:
         super().attach_data(data)
         self._target_table = self._target_version = None
+        self._logits_table = None
         if self.own_imitation:
             # A fixed split (the same rows for every run on this data set), so a resumed run
             # holds out the rows it held out before.
@@ -351,6 +393,7 @@ class PeblDDQN(Algorithm):
     def load_state_dict(self, state: dict) -> None:
         super().load_state_dict(state)
         self._target_table = self._target_version = None  # another target network
+        self._logits_table = None  # another G
         if self.own_imitation:
             assert self.q.imitation is not None
             self.q.imitation.requires_grad_(not bool(self.imitation_stopped))
@@ -430,8 +473,16 @@ class PeblDDQN(Algorithm):
         cfg = self.config
         prior, prior_next = self.cached_priors(batch.index)
         target_next = self.cached_target(batch.index)
+        logits_obs, logits_next = self.cached_logits(batch.index)
         q_all, logits, next_q = self.fast(self.forward_terms)(
-            batch.obs, batch.next_obs, self.c_pi, prior, prior_next, target_next
+            batch.obs,
+            batch.next_obs,
+            self.c_pi,
+            prior,
+            prior_next,
+            target_next,
+            logits_obs,
+            logits_next,
         )
         y = self.target_from(batch.reward, batch.terminal, next_q)
         idx = batch.action.view(1, -1, 1).expand(q_all.shape[0], -1, 1)

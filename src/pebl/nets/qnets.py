@@ -145,9 +145,12 @@ class EnsembleQNetwork(nn.Module):
         return trainable, self.prior_values(obs)
 
     def values_and_logits(
-        self, obs: Tensor, prior: Tensor | None = None
+        self, obs: Tensor, prior: Tensor | None = None, logits: Tensor | None = None
     ) -> tuple[Tensor, Tensor | None]:
         """Q heads ``[H, B, |A|]`` and the imitation logits ``[B, |A|]`` (None without the
-        imitation head) from one pass of the torso."""
+        imitation head) from one pass of the torso; ``logits``: the imitation logits at
+        ``obs``, when already known (a stopped behaviour model's, from a table)."""
         features = self.torso(obs)
-        return self._values(features, obs, prior), self.logits(obs, features)
+        if logits is None:
+            logits = self.logits(obs, features)
+        return self._values(features, obs, prior), logits
