@@ -306,6 +306,18 @@ def test_frozen_prior_cache_matches_the_online_priors():
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
 
 
+def cached_and_plain(cached_config, plain_config, data, seed):
+    """Two PEBL DDQNs with the same weights (the first's, from ``seed``), one with a cache
+    setting and one without, on the same attached data set."""
+    torch.manual_seed(seed)
+    cached = PeblDDQN(OBS, 6, cached_config)
+    plain = PeblDDQN(OBS, 6, plain_config)
+    plain.load_state_dict(cached.state_dict())
+    cached.attach_data(data)
+    plain.attach_data(data)
+    return cached, plain
+
+
 @pytest.mark.parametrize("variant", [{}, {"prior_torso": "frozen"}, {"support_threshold": 0.3}])
 def test_target_cache_gives_the_uncached_updates_across_target_updates(variant):
     """cache_target: the target net's values at s' from a table rebuilt after every target
@@ -318,12 +330,9 @@ def test_target_cache_gives_the_uncached_updates_across_target_updates(variant):
     data = random_transitions(n, g)
     masks = torch.rand(n, 3, generator=g) > 0.2
     kw = {"heads": 3, "hidden": (8,), "batch_size": 16, "target_update_every": 3, **variant}
-    torch.manual_seed(7)
-    cached = PeblDDQN(OBS, 6, PeblDDQNConfig(cache_target=True, **kw))
-    plain = PeblDDQN(OBS, 6, PeblDDQNConfig(**kw))
-    plain.load_state_dict(cached.state_dict())
-    cached.attach_data(data)
-    plain.attach_data(data)
+    cached, plain = cached_and_plain(
+        PeblDDQNConfig(cache_target=True, **kw), PeblDDQNConfig(**kw), data, seed=7
+    )
     sampler = Sampler(data, 16, seed=0, masks=masks)
     for step in range(10):
         if step == 5:  # another run's checkpoint at the same update count: other target net
@@ -656,12 +665,7 @@ def test_a_stopped_imitation_networks_logits_come_from_a_table_with_cache_target
 
     data = _transitions()
     cfg = {"imitation_check_every": 2, "imitation_patience": 1, "learning_rate": 1e-2}
-    torch.manual_seed(3)
-    cached = PeblDDQN(OBS, 6, _own(cache_target=True, **cfg))
-    plain = PeblDDQN(OBS, 6, _own(**cfg))
-    plain.load_state_dict(cached.state_dict())
-    cached.attach_data(data)
-    plain.attach_data(data)
+    cached, plain = cached_and_plain(_own(cache_target=True, **cfg), _own(**cfg), data, seed=3)
     sampler = Sampler(data, 16, seed=0, masks=torch.ones(60, 3, dtype=torch.bool))
     tabled = 0
     for step in range(40):

@@ -212,7 +212,7 @@ def write_summary_table(folder: str | Path) -> Path:
     """``folder/summary.md``: one row per data-set record (``*.json``) in ``folder``."""
     import json
 
-    from pebl.io import atomic_path
+    from pebl.io import write_lines
 
     folder = Path(folder)
     rows = []
@@ -248,6 +248,5 @@ def write_summary_table(folder: str | Path) -> Path:
             f"{num(r.get('return_to_go_max'))} |"
         )
     out = folder / "summary.md"
-    with atomic_path(out) as tmp:
-        tmp.write_text("\n".join(lines) + "\n")
+    write_lines(out, lines)
     return out

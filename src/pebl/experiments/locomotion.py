@@ -525,7 +525,7 @@ def write_pessimism_table(
     a value far above every return the data reached is over-estimation on the data itself."""
     import numpy as np
 
-    from pebl.io import atomic_path
+    from pebl.io import write_lines
 
     lines = [
         "PEBL SAC's pessimism at the end of training: mean over the last tenth of the logged "
@@ -555,8 +555,7 @@ def write_pessimism_table(
             f"{last('lower_policy_mean') - last('q_data_mean'):+.3g} | {gap} | "
             f"{last('q_data_mean'):.4g} | {'—' if g is None else f'{g:.4g}'} |"
         )
-    with atomic_path(results / "pessimism.md") as tmp:
-        tmp.write_text("\n".join(lines) + "\n")
+    write_lines(results / "pessimism.md", lines)
 
 
 __all__ = ["GRID", "PROFILES", "aggregate"]

@@ -129,7 +129,7 @@ GRID = Maze2dGrid()
 # --------------------------------------------------------------------------- aggregation
 def aggregate(results: Path) -> dict:
     """``summary.json``, ``summary.md`` (beside the thesis and CORL) and ``curves.png``."""
-    from pebl.io import atomic_path, write_json
+    from pebl.io import atomic_path, write_json, write_lines
 
     rows = [json.loads(p.read_text()) for p in sorted((results / "runs").glob("*.json"))]
     if not rows:
@@ -198,8 +198,7 @@ def aggregate(results: Path) -> dict:
         + "; ".join(f"{k} {' / '.join(map(str, v))}" for k, v in CORL.items())
         + " (umaze / medium / large)",
     ]
-    with atomic_path(results / "summary.md") as tmp:
-        tmp.write_text("\n".join(lines) + "\n")
+    write_lines(results / "summary.md", lines)
     with atomic_path(results / "runs.md") as tmp:
         tmp.write_text(run_table(rows))
     _curves(rows, results)

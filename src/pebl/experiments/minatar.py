@@ -180,7 +180,7 @@ def aggregate(results: Path) -> dict:
     """Write ``summary.json``, ``summary.md``, the figures and the tables beside them
     (``by_label.md``, ``criteria.md``, ``by_length.md``, ``values.md``) from
     ``results/runs/*.json`` and ``results/metrics/*.csv``."""
-    from pebl.io import atomic_path, write_json
+    from pebl.io import atomic_path, write_json, write_lines
 
     rows = load_results(results)
     if not rows:
@@ -232,8 +232,7 @@ def aggregate(results: Path) -> dict:
             f"[{e['return_mean_ci95'][0]:.2f}, {e['return_mean_ci95'][1]:.2f}] | "
             f"{fmt(e, 'overestimation_mean')} | {fmt(e, 'overestimation_lower')} |"
         )
-    with atomic_path(results / "summary.md") as tmp:
-        tmp.write_text("\n".join(lines) + "\n")
+    write_lines(results / "summary.md", lines)
     if len({e["algo"] for e in summary}) > 1:
         with atomic_path(results / "by_label.md") as tmp:
             tmp.write_text(label_table(summary))
@@ -283,7 +282,7 @@ def write_length_table(rows: list[dict], results: Path) -> int:
     same data set at other step counts in the sibling result directories (``../small``,
     ``../ablation``, ...): the training-length question of the diagnosis, answered on the
     cells where both lengths ran. Returns the number of runs paired (0: no file written)."""
-    from pebl.io import atomic_path
+    from pebl.io import write_lines
 
     others: dict[tuple[str, str, str, int], list[tuple[dict, str]]] = {}
     for sibling in sorted(p for p in results.parent.iterdir() if p.is_dir() and p != results):
@@ -335,8 +334,7 @@ def write_length_table(rows: list[dict], results: Path) -> int:
             f"| {r['env'].partition(':')[2]} | {float(r['dataset']['epsilon']):g} | {r['seed']} "
             f"| {run_label(r)} | {r['gradient_steps']} | {cell(r)} | {other} |"
         )
-    with atomic_path(results / "by_length.md") as tmp:
-        tmp.write_text("\n".join(lines) + "\n")
+    write_lines(results / "by_length.md", lines)
     return len(paired)
 
 
@@ -353,7 +351,7 @@ def write_value_table(rows: list[dict], results: Path) -> int:
     out; returns the number of rows (with none, no file: an older one is removed)."""
     import csv
 
-    from pebl.io import atomic_path
+    from pebl.io import write_lines
 
     order = {name: i for i, name in enumerate((*ALGOS, *VARIANTS))}
     entries = []
@@ -408,8 +406,7 @@ def write_value_table(rows: list[dict], results: Path) -> int:
             f"{num(over.get('discounted_return_mean'))} | {num(over.get('mean'), True)} | "
             f"{num(over.get('lower_bound'), True)} |"
         )
-    with atomic_path(results / "values.md") as tmp:
-        tmp.write_text("\n".join(lines) + "\n")
+    write_lines(results / "values.md", lines)
     return len(entries)
 
 
