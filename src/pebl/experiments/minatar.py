@@ -237,10 +237,11 @@ def aggregate(results: Path) -> dict:
         with atomic_path(results / "by_label.md") as tmp:
             tmp.write_text(label_table(summary))
     _figures(summary, results)
-    _value_curves(rows, results)
+    logged = value_metrics(rows, results)  # each run's metrics, read once for both
+    _value_curves(rows, results, logged)
     judged = write_criteria(rows, results)
     paired = write_length_table(rows, results)
-    valued = write_value_table(rows, results)
+    valued = write_value_table(rows, results, logged)
     return {
         "cells": len(summary),
         "runs": len(rows),
@@ -341,38 +342,49 @@ def write_length_table(rows: list[dict], results: Path) -> int:
 #: points of a run's training at which ``values.md`` reads the value on the data's actions
 VALUE_POINTS = 5
 
+Logged = dict[int, dict[str, str]]  # a run's training metrics: step -> its CSV row
 
-def write_value_table(rows: list[dict], results: Path) -> int:
+
+def value_metrics(rows: list[dict], results: Path) -> list[Logged]:
+    """Each run's logged training metrics (``metrics/<run>.csv``) that carry the value on the
+    data's actions (``q_data_mean``), step -> row; empty where the run kept none."""
+    import csv
+
+    out: list[Logged] = []
+    for r in rows:
+        game, eps = r["env"].partition(":")[2], float(r["dataset"]["epsilon"])
+        path = results / "metrics" / f"{run_name(game, run_label(r), eps, r['seed'])}.csv"
+        if not path.exists():
+            out.append({})
+            continue
+        with path.open() as f:
+            out.append({int(x["step"]): x for x in csv.DictReader(f) if x.get("q_data_mean")})
+    return out
+
+
+def write_value_table(rows: list[dict], results: Path, logged: list[Logged] | None = None) -> int:
     """``values.md``: each value-based run's value on the data's actions (``q_data_mean`` of
     its ``metrics/<run>.csv``) at each fifth of its gradient steps, its σ on them at the end,
     and beside them its return, its start-state estimate, the discounted return G0 and the
     over-estimation (the ensemble mean's, and the lower bound's where there is one). Runs
     without metrics or an over-estimation, or whose metrics lack one of those steps, are left
-    out; returns the number of rows (with none, no file: an older one is removed)."""
-    import csv
-
+    out; returns the number of rows (with none, no file: an older one is removed).
+    ``logged``: :func:`value_metrics` of ``rows``, when already read."""
     from pebl.io import write_lines
 
     order = {name: i for i, name in enumerate((*ALGOS, *VARIANTS))}
     entries = []
-    for r in rows:
+    for r, metrics in zip(rows, logged or value_metrics(rows, results), strict=True):
         over = r.get("overestimation")
-        game, eps = r["env"].partition(":")[2], float(r["dataset"]["epsilon"])
-        label = run_label(r)
-        path = results / "metrics" / f"{run_name(game, label, eps, r['seed'])}.csv"
-        if not over or not path.exists():
-            continue
-        with path.open() as f:
-            logged = {int(row["step"]): row for row in csv.DictReader(f) if row.get("q_data_mean")}
         steps = int(r["gradient_steps"])
         points = [round(k * steps / VALUE_POINTS) for k in range(1, VALUE_POINTS + 1)]
-        if not logged or any(p not in logged for p in points):
-            continue  # a run logged at other steps (or unfinished): no row rather than a wrong one
-        values = [float(logged[p]["q_data_mean"]) for p in points]
-        sigma = logged[points[-1]].get("sigma_data")
-        entries.append(
-            ((game, eps, r["seed"], order.get(r["algo"], len(order)), label), r, values, sigma)
-        )
+        if not over or not metrics or any(p not in metrics for p in points):
+            continue  # no metrics, or logged at other steps: no row rather than a wrong one
+        game, eps = r["env"].partition(":")[2], float(r["dataset"]["epsilon"])
+        values = [float(metrics[p]["q_data_mean"]) for p in points]
+        sigma = metrics[points[-1]].get("sigma_data")
+        key = (game, eps, r["seed"], order.get(r["algo"], len(order)), run_label(r))
+        entries.append((key, r, values, sigma))
     if not entries:
         (results / "values.md").unlink(missing_ok=True)  # no stale table
         return 0
@@ -505,11 +517,10 @@ def _figures(summary: list[dict], results: Path) -> None:
     plt.close(fig)
 
 
-def _value_curves(rows: list[dict], results: Path) -> None:
+def _value_curves(rows: list[dict], results: Path, logged: list[Logged]) -> None:
     """``q_curves.png``: Q on the data's actions against gradient steps for the value-based
-    runs whose metrics were kept (``metrics/<run>.csv``): one panel per (game, epsilon)."""
-    import csv
-
+    runs whose metrics were kept (``logged``: :func:`value_metrics`): one panel per (game,
+    epsilon)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -519,20 +530,13 @@ def _value_curves(rows: list[dict], results: Path) -> None:
 
     curves: dict[tuple[str, float], list[tuple[str, int, tuple[int, ...], tuple[float, ...]]]]
     curves = {}
-    for r in rows:
-        game, eps = r["env"].partition(":")[2], float(r["dataset"]["epsilon"])
-        path = results / "metrics" / f"{run_name(game, run_label(r), eps, r['seed'])}.csv"
-        if r["algo"] == "bc" or not path.exists():
+    for r, metrics in zip(rows, logged, strict=True):
+        if r["algo"] == "bc" or not metrics:
             continue
-        with path.open() as f:
-            points = [
-                (int(row["step"]), float(row["q_data_mean"]))
-                for row in csv.DictReader(f)
-                if row.get("q_data_mean")
-            ]
-        if points:
-            steps, q = zip(*points, strict=True)
-            curves.setdefault((game, eps), []).append((run_label(r), r["seed"], steps, q))
+        game, eps = r["env"].partition(":")[2], float(r["dataset"]["epsilon"])
+        steps = tuple(sorted(metrics))
+        q = tuple(float(metrics[s]["q_data_mean"]) for s in steps)
+        curves.setdefault((game, eps), []).append((run_label(r), r["seed"], steps, q))
     if not curves:
         return
     games = sorted({g for g, _ in curves})
